@@ -1,0 +1,1 @@
+"""cellscan pipeline: DAG, artefact store, configuration and the CLI."""

@@ -1,0 +1,4 @@
+"""The cellscan command line."""
+def main() -> None:
+    """Entry point."""
+

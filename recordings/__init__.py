@@ -1,0 +1,1 @@
+"""Recordings: formats, readers, writers, drivers and the simulator."""

@@ -1,0 +1,1 @@
+"""cellscan stages: one subpackage per stage of the DAG."""
