@@ -1,4 +1,43 @@
-"""The cellscan command line."""
-def main() -> None:
-    """Entry point."""
+"""The ``cellscan`` command line: one module per command, shared options in :mod:`.options`."""
 
+from __future__ import annotations
+
+import logging
+
+import click
+
+from cellscan.pipeline.cli.demo import demo
+from cellscan.pipeline.cli.ingest import ingest
+from cellscan.pipeline.cli.inspect import inspect
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("-v", "--verbose", count=True, help="More output (-vv for debug).")
+@click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors.")
+@click.version_option(package_name="cellscan")
+def cli(verbose: int, quiet: bool) -> None:
+    """cellscan: accurate 3D scans from a depth camera on an industrial robot.
+
+    A run lives in a workspace folder WS. Each stage reads the artefacts of the stages before it and
+    writes its own into WS/<stage>/ with a manifest.json; a stage whose inputs and parameters are
+    unchanged is skipped.
+
+    \b
+    Start with:
+      cellscan inspect RECORDING        what is in a recording, and what ingest would use
+      cellscan ingest RECORDING -o WS   frames, camera, joints and poses into WS/ingest/
+      cellscan demo -o WS               simulate a scan and run every stage on it
+    """
+    level = logging.WARNING if quiet else logging.DEBUG if verbose > 1 else logging.INFO
+    logging.basicConfig(level=level, format="%(message)s")
+    logging.getLogger("cellscan").setLevel(level)
+
+
+cli.add_command(inspect)
+cli.add_command(ingest)
+cli.add_command(demo)
+
+
+def main() -> None:
+    """Console-script entry point."""
+    cli()

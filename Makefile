@@ -1,0 +1,70 @@
+# cellscan: make targets wrap the CLI. Variables: REC= (recording), WS= (workspace), CONFIG= (cell.toml).
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+WS ?= ws
+REC ?=
+CONFIG ?=
+ARGS ?=
+CONFIG_ARG := $(if $(CONFIG),--config $(CONFIG),)
+DEMO_WS ?= demo-ws
+MYPY_SHIM := .mypy_shim
+
+.PHONY: setup test test-fast lint format ingest inspect demo bench golden clean
+
+$(BIN)/.installed: pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $@
+
+setup: $(BIN)/.installed
+
+## test: lint, then the whole test suite (slow end-to-end tests included)
+test: setup lint
+	$(BIN)/pytest -q
+
+## test-fast: the suite without tests marked slow
+test-fast: setup
+	$(BIN)/pytest -q -m "not slow"
+
+# mypy cannot follow setuptools' package-dir mapping, so it reads the packages through a symlink farm.
+$(MYPY_SHIM)/cellscan:
+	mkdir -p $@
+	for p in pipeline stages recordings reports; do ln -sfn ../../$$p $@/$$p; done
+
+lint: setup $(MYPY_SHIM)/cellscan
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	MYPYPATH=$(MYPY_SHIM) $(BIN)/mypy -p cellscan.pipeline -p cellscan.stages -p cellscan.recordings -p cellscan.reports
+	MYPYPATH=$(MYPY_SHIM):tests $(BIN)/mypy tests
+
+format: setup
+	$(BIN)/ruff check --fix .
+	$(BIN)/ruff format .
+
+## ingest: make ingest REC=scan.mcap WS=ws [CONFIG=cell.toml] [ARGS="--force"]
+ingest: setup
+	@test -n "$(REC)" || (echo "usage: make ingest REC=<recording> [WS=ws] [CONFIG=cell.toml]" >&2; exit 2)
+	$(BIN)/cellscan ingest $(REC) -o $(WS) $(CONFIG_ARG) $(ARGS)
+
+## inspect: make inspect REC=scan.bag
+inspect: setup
+	@test -n "$(REC)" || (echo "usage: make inspect REC=<recording>" >&2; exit 2)
+	$(BIN)/cellscan inspect $(REC) $(ARGS)
+
+## demo: write the built-in demo recording, then run every stage that exists on it
+demo: setup
+	rm -rf $(DEMO_WS)
+	$(BIN)/cellscan demo -o $(DEMO_WS)
+
+## bench: benchmarks; results in tests/bench/results/
+bench: setup
+	$(BIN)/python -m tests.bench.ingest_bench --out tests/bench/results/ingest.json
+
+## golden: regenerate tests/golden/ from tests/data/ (review the diff before committing)
+golden: setup
+	$(BIN)/python -m tests.golden_tool regenerate
+
+clean:
+	rm -rf build $(DEMO_WS) .pytest_cache .mypy_cache .ruff_cache

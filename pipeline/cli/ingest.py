@@ -1,0 +1,99 @@
+"""``cellscan ingest``: a recording into WS/ingest/."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from cellscan.pipeline.cli.options import (
+    config_option,
+    echo,
+    force_option,
+    library_errors,
+    progress_bar,
+    recording_argument,
+    warn,
+    workspace_option,
+)
+from cellscan.pipeline.config import CellConfig, load_config, parse_transform
+from cellscan.pipeline.runner import StageRun, run_stage
+from cellscan.recordings.topics import TopicOverrides
+from cellscan.stages.ingest import IngestSettings
+
+
+def settings_from(config: CellConfig, **cli: object) -> IngestSettings:
+    """Merge the cell configuration with command-line values (the command line wins)."""
+    topics = TopicOverrides(
+        depth=cli.get("depth_topic") or config.topics.depth,  # type: ignore[arg-type]
+        camera_info=cli.get("camera_info_topic") or config.topics.camera_info,  # type: ignore[arg-type]
+        joint_states=cli.get("joint_topic") or config.topics.joint_states,  # type: ignore[arg-type]
+    )
+    hand_eye = cli.get("flange_T_camera")
+    scale, offset = cli.get("depth_scale"), cli.get("time_offset")
+    return IngestSettings(
+        topics=topics,
+        depth_scale=float(scale) if isinstance(scale, float) else config.depth_scale,
+        time_offset_s=float(offset) if isinstance(offset, float) else config.time_offset_s,
+        urdf=cli.get("urdf") or config.urdf,  # type: ignore[arg-type]
+        base_frame=str(cli.get("base_frame") or config.base_frame),
+        flange_frame=str(cli.get("flange_frame") or config.flange_frame),
+        flange_T_camera=parse_transform(hand_eye, "--flange-T-camera")
+        if isinstance(hand_eye, str)
+        else config.flange_T_camera,
+    )
+
+
+def report(run: StageRun, ws: Path) -> None:
+    """Print what a stage run did, with its warnings."""
+    manifest = run.manifest
+    if run.skipped:
+        echo(f"{run.stage}: up to date in {ws / run.stage} (use --force to rerun)")
+        return
+    for warning in manifest.get("warnings", []):
+        warn(warning)
+    for note in manifest.get("notes", []):
+        echo(f"note: {note}")
+    c = manifest["counts"]
+    echo(
+        f"ingest: {c['frames']} frames {c['width']}x{c['height']} (depth scale {c['depth_scale']:.6g} m from "
+        f"{c['depth_scale_source']}), {c['joint_samples']} joint samples, {c['poses']} poses, "
+        f"{manifest['seconds']:.1f} s -> {ws / run.stage}"
+    )
+
+
+@click.command()
+@recording_argument
+@workspace_option
+@config_option
+@click.option("--depth-topic", help="Depth image topic (default: found by type and name).")
+@click.option("--camera-info-topic", help="CameraInfo topic of the depth stream.")
+@click.option("--joint-topic", help="JointState topic (default: /joint_states).")
+@click.option("--depth-scale", type=float, help="Metres per depth unit (default: from the recording).")
+@click.option("--time-offset", type=float, help="Seconds added to camera stamps to get robot time.")
+@click.option("--urdf", type=click.Path(exists=True, dir_okay=False, path_type=Path), help="Robot URDF.")
+@click.option("--base-frame", help="Robot base frame (default base_link).")
+@click.option("--flange-frame", help="Robot flange frame (default tool0).")
+@click.option(
+    "--flange-T-camera",
+    "flange_T_camera",
+    help="Hand-eye to the depth optical frame: 'x,y,z,roll,pitch,yaw' or 'x,y,z,qx,qy,qz,qw' (m, rad).",
+)
+@force_option
+@library_errors
+def ingest(recording: Path, ws: Path, config: Path | None, force: bool, **cli: object) -> None:
+    """Read RECORDING into WS/ingest/: frames, camera, joints and poses.
+
+    RECORDING is a ROS 1 bag, a ROS 2 bag folder (MCAP or sqlite3), an MCAP file or a realsense-viewer
+    .bag. Topics are found by type and name; flange poses come from the joint states through the robot
+    model (--urdf, else /robot_description, else the built-in ABB IRB 2600-12/1.65).
+
+    \b
+    Example:
+      cellscan ingest scan.mcap -o ws
+      cellscan ingest scan_bag/ -o ws --flange-T-camera 0.05,0,0.08,0,-1.5708,0
+    """
+    settings = settings_from(load_config(config), **cli)
+    with progress_bar("ingest") as progress:
+        run = run_stage(ws, "ingest", settings, {"recording": recording}, force=force, progress=progress)
+    report(run, ws)

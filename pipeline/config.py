@@ -1,0 +1,177 @@
+"""The cell configuration file (TOML) and parsing of transforms given on the command line.
+
+Example ``cell.toml``::
+
+    [topics]                      # override topic discovery
+    depth = "/camera/camera/depth/image_rect_raw"
+    camera_info = "/camera/camera/depth/camera_info"
+    joint_states = "/joint_states"
+
+    [camera]
+    depth_scale = 0.001           # metres per depth unit
+    time_offset_s = 0.0           # added to camera stamps to get robot-clock stamps
+
+    [robot]
+    urdf = "irb2600.urdf"         # relative to this file; default: /robot_description, else built-in
+    base_frame = "base_link"
+    flange_frame = "tool0"
+
+    [hand_eye]                    # flange_T_camera, to the depth optical frame
+    xyz = [0.05, 0.0, 0.08]
+    rpy = [0.0, -1.5708, 0.0]     # or quat_xyzw = [...], or matrix = [[...4x4...]]
+
+    [part]                        # used by later stages
+    base_T_part = { xyz = [1.2, 0.0, 0.1], rpy = [0.0, 0.0, 0.0] }
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from cellscan.pipeline.errors import ConfigError
+from cellscan.recordings.topics import TopicOverrides
+
+KNOWN: dict[str, set[str]] = {
+    "topics": {"depth", "camera_info", "joint_states"},
+    "camera": {"depth_scale", "time_offset_s"},
+    "robot": {"urdf", "base_frame", "flange_frame"},
+    "hand_eye": {"xyz", "rpy", "quat_xyzw", "matrix"},
+    "part": {"base_T_part", "reference", "bbox_m"},
+}
+
+
+@dataclass(frozen=True)
+class CellConfig:
+    """The cell configuration; every field has a default so no file is needed."""
+
+    source: str = "defaults"
+    topics: TopicOverrides = field(default_factory=TopicOverrides)
+    depth_scale: float | None = None
+    time_offset_s: float = 0.0
+    urdf: Path | None = None
+    base_frame: str = "base_link"
+    flange_frame: str = "tool0"
+    flange_T_camera: tuple[float, ...] | None = None
+    part: dict[str, Any] = field(default_factory=dict)
+
+
+def _number(value: Any, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(f"{where}: {value!r} is not a number")
+    return float(value)
+
+
+def _vector(value: Any, n: int, where: str) -> list[float]:
+    if not isinstance(value, list) or len(value) != n:
+        raise ConfigError(f"{where}: expected a list of {n} numbers, got {value!r}")
+    return [_number(v, where) for v in value]
+
+
+def transform_from_table(table: Any, where: str) -> tuple[float, ...]:
+    """Build a row-major 4x4 from ``{xyz, rpy | quat_xyzw}`` or ``{matrix}`` (metres, radians)."""
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: expected a table with xyz and rpy or quat_xyzw, or matrix")
+    if "matrix" in table:
+        rows = table["matrix"]
+        if not isinstance(rows, list) or len(rows) != 4:
+            raise ConfigError(f"{where}.matrix: expected 4 rows of 4 numbers")
+        matrix = np.array([_vector(r, 4, f"{where}.matrix") for r in rows])
+        _check_rigid(matrix, where)
+        return tuple(matrix.reshape(-1).tolist())
+    xyz = _vector(table.get("xyz"), 3, f"{where}.xyz")
+    if "quat_xyzw" in table:
+        quat = _vector(table["quat_xyzw"], 4, f"{where}.quat_xyzw")
+        if not np.isclose(np.linalg.norm(quat), 1.0, atol=1e-6):
+            raise ConfigError(f"{where}.quat_xyzw: {quat} is not a unit quaternion")
+        rot = Rotation.from_quat(quat)
+    elif "rpy" in table:
+        rot = Rotation.from_euler("xyz", _vector(table["rpy"], 3, f"{where}.rpy"))
+    else:
+        raise ConfigError(f"{where}: expected rpy or quat_xyzw beside xyz")
+    matrix = np.eye(4)
+    matrix[:3, :3], matrix[:3, 3] = rot.as_matrix(), xyz
+    return tuple(matrix.reshape(-1).tolist())
+
+
+def _check_rigid(matrix: np.ndarray, where: str) -> None:
+    rot = matrix[:3, :3]
+    if not (
+        np.allclose(rot @ rot.T, np.eye(3), atol=1e-6) and np.isclose(np.linalg.det(rot), 1.0, atol=1e-6)
+    ):
+        raise ConfigError(f"{where}: the rotation part is not a rotation matrix")
+    if not np.allclose(matrix[3], [0, 0, 0, 1]):
+        raise ConfigError(f"{where}: the last row must be 0 0 0 1")
+
+
+def parse_transform(text: str, where: str) -> tuple[float, ...]:
+    """Parse ``x,y,z,roll,pitch,yaw`` (6 numbers) or ``x,y,z,qx,qy,qz,qw`` (7) into a row-major 4x4."""
+    try:
+        values = [float(v) for v in text.replace(",", " ").split()]
+    except ValueError as exc:
+        raise ConfigError(f"{where}: {text!r} is not a list of numbers") from exc
+    if len(values) == 6:
+        return transform_from_table({"xyz": values[:3], "rpy": values[3:]}, where)
+    if len(values) == 7:
+        return transform_from_table({"xyz": values[:3], "quat_xyzw": values[3:]}, where)
+    raise ConfigError(
+        f"{where}: expected x,y,z,roll,pitch,yaw or x,y,z,qx,qy,qz,qw; got {len(values)} numbers"
+    )
+
+
+def _check_keys(data: dict[str, Any], path: Path) -> None:
+    for section, body in data.items():
+        if section not in KNOWN:
+            raise ConfigError(f"{path}: unknown section [{section}]; expected one of {sorted(KNOWN)}")
+        if not isinstance(body, dict):
+            raise ConfigError(f"{path}: [{section}] must be a table")
+        for key in body:
+            if key not in KNOWN[section]:
+                raise ConfigError(
+                    f"{path}: unknown key {section}.{key}; expected one of {sorted(KNOWN[section])}"
+                )
+
+
+def _text(body: dict[str, Any], key: str, where: str, default: str | None = None) -> str | None:
+    value = body.get(key, default)
+    if value is not None and not isinstance(value, str):
+        raise ConfigError(f"{where}.{key}: expected a string, got {value!r}")
+    return value
+
+
+def load_config(path: Path | None) -> CellConfig:
+    """Read a cell configuration file; None gives the defaults.
+
+    Raises:
+        ConfigError: The file is missing, not TOML, or holds an unknown key or a bad value.
+    """
+    if path is None:
+        return CellConfig()
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the cell configuration ({exc.strerror})") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from exc
+    _check_keys(data, path)
+    topics, camera, robot = data.get("topics", {}), data.get("camera", {}), data.get("robot", {})
+    urdf = _text(robot, "urdf", f"{path}: robot")
+    scale = camera.get("depth_scale")
+    return CellConfig(
+        source=str(path),
+        topics=TopicOverrides(**{k: _text(topics, k, f"{path}: topics") for k in topics}),
+        depth_scale=None if scale is None else _number(scale, f"{path}: camera.depth_scale"),
+        time_offset_s=_number(camera.get("time_offset_s", 0.0), f"{path}: camera.time_offset_s"),
+        urdf=(path.parent / urdf) if urdf else None,
+        base_frame=_text(robot, "base_frame", f"{path}: robot", "base_link") or "base_link",
+        flange_frame=_text(robot, "flange_frame", f"{path}: robot", "tool0") or "tool0",
+        flange_T_camera=transform_from_table(data["hand_eye"], f"{path}: hand_eye")
+        if "hand_eye" in data
+        else None,
+        part=dict(data.get("part", {})),
+    )

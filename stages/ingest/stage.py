@@ -1,0 +1,341 @@
+"""The ingest stage: a recording in, the frames, camera, joints and poses artefacts out.
+
+Two passes over the recording keep memory bounded: the first reads the small topics (camera_info,
+joint states, /tf_static, /robot_description, realsense options), the second streams the depth frames
+straight into ``frames.parquet``. Poses are then computed for the kept frames' stamps.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from cellscan.recordings.camera import CameraIntrinsics
+from cellscan.recordings.depth import decode_depth, default_depth_scale
+from cellscan.recordings.errors import RecordingError
+from cellscan.recordings.reader import Recording, open_recording
+from cellscan.recordings.robot import RobotModel
+from cellscan.recordings.tf import TransformTree
+from cellscan.recordings.topics import TopicChoice, TopicOverrides, choose_topics
+from cellscan.stages.errors import IngestError
+from cellscan.stages.ingest.frames import FrameWriter
+from cellscan.stages.ingest.joints import JointSamples, interpolate, stamp_ns
+
+Progress = Callable[[int, int], None]
+"""Called with (frames done, frames in the recording) as frames stream."""
+
+OUTPUTS = ("frames.parquet", "camera.parquet", "joints.parquet", "poses.parquet")
+MATRIX = pa.list_(pa.float64(), 16)
+
+
+@dataclass(frozen=True)
+class IngestSettings:
+    """Parameters of ingest (everything but the recording itself).
+
+    Attributes:
+        topics: Topic names that override discovery.
+        depth_scale: Metres per depth unit; None takes the recording's (or the encoding's default).
+        time_offset_s: Added to camera stamps to get robot-clock stamps.
+        urdf: Robot URDF file; None takes ``/robot_description`` or the built-in IRB 2600.
+        base_frame: Robot base frame name.
+        flange_frame: Robot flange frame name.
+        flange_T_camera: Hand-eye transform (row-major 16 floats) to the depth optical frame; None takes
+            the recording's /tf_static chain.
+    """
+
+    topics: TopicOverrides = field(default_factory=TopicOverrides)
+    depth_scale: float | None = None
+    time_offset_s: float = 0.0
+    urdf: Path | None = None
+    base_frame: str = "base_link"
+    flange_frame: str = "tool0"
+    flange_T_camera: tuple[float, ...] | None = None
+
+    def to_params(self) -> dict[str, Any]:
+        """JSON-ready parameters for the manifest."""
+        params = asdict(self)
+        params["urdf"] = str(self.urdf) if self.urdf else None
+        params["flange_T_camera"] = list(self.flange_T_camera) if self.flange_T_camera else None
+        return params
+
+
+@dataclass
+class IngestSummary:
+    """What ingest did: counts for the manifest and things the user should know."""
+
+    counts: dict[str, Any] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+
+@dataclass
+class _Metadata:
+    """Everything read in the first pass."""
+
+    camera: CameraIntrinsics | None = None
+    camera_messages: int = 0
+    joints: JointSamples = field(default_factory=JointSamples)
+    tf: TransformTree = field(default_factory=TransformTree)
+    robot_description: str | None = None
+    depth_units: float | None = None
+
+
+def ingest(
+    recording: Path, settings: IngestSettings, out_dir: Path, progress: Progress | None = None
+) -> IngestSummary:
+    """Turn a recording into ingest artefacts in ``out_dir``.
+
+    Args:
+        recording: A ROS 1 bag, a ROS 2 bag folder, an MCAP file or a realsense-viewer bag.
+        settings: Ingest parameters.
+        out_dir: Existing, empty folder for the outputs (the runner renames it into place).
+        progress: Optional callback as frames stream.
+
+    Returns:
+        Counts, warnings and notes.
+
+    Raises:
+        IngestError: The recording does not give what ingest needs.
+        RecordingError: The recording cannot be read.
+    """
+    summary = IngestSummary()
+    with open_recording(recording) as rec:
+        summary.notes.extend(rec.notes)
+        topics = choose_topics(rec, settings.topics)
+        meta = _read_metadata(rec, topics)
+        camera = _require_camera(rec, topics, meta)
+        with FrameWriter(out_dir / "frames.parquet") as frames:
+            total = _stream_frames(rec, topics, camera, frames, progress)
+        if not frames.stamps:
+            raise IngestError(
+                f"{rec.path}: none of the {total} messages on {topics.depth} is a usable depth frame "
+                f"(skipped: {frames.skipped or 'none'})"
+            )
+        scale, scale_source = _depth_scale(settings, meta, rec, topics, frames.encodings)
+        robot = _robot_model(settings, meta, rec)
+        hand_eye, hand_eye_source = _hand_eye(settings, meta, camera, summary)
+        _write_camera(out_dir / "camera.parquet", camera, topics, scale, scale_source)
+        stamps, positions = _joint_table(rec, topics, meta, robot, summary)
+        _write_joints(out_dir / "joints.parquet", robot, stamps, positions)
+        poses, outside = _write_poses(
+            out_dir / "poses.parquet", frames.stamps, settings, robot, stamps, positions, hand_eye
+        )
+        if outside and len(stamps):
+            summary.warnings.append(
+                f"{outside} of {len(frames.stamps)} frames lie outside the joint data's time span "
+                "and have no pose (not extrapolated)"
+            )
+        summary.counts = {
+            "format": rec.format,
+            "topics": {k: v for k, v in asdict(topics).items() if v is not None},
+            "depth_messages": total,
+            "frames": len(frames.stamps),
+            "frames_skipped": frames.skipped,
+            "width": camera.width,
+            "height": camera.height,
+            "depth_scale": scale,
+            "depth_scale_source": scale_source,
+            "joint_samples": len(stamps),
+            "joint_samples_skipped": meta.joints.skipped,
+            "poses": poses,
+            "frames_outside_joint_data": outside,
+            "robot_model": robot.source,
+            "hand_eye_source": hand_eye_source,
+        }
+    for reason, n in frames.skipped.items():
+        summary.warnings.append(f"skipped {n} depth frame(s): {reason.replace('_', ' ')}")
+    return summary
+
+
+def _read_metadata(rec: Recording, topics: TopicChoice) -> _Metadata:
+    meta = _Metadata()
+    for message in rec.messages(topics.metadata_topics()):
+        where = f"{rec.path}: {message.topic}"
+        if message.topic == topics.camera_info:
+            _add_camera_info(meta, message.msg, where)
+        elif message.topic == topics.joint_states:
+            meta.joints.add(message.msg, message.log_time_ns, where)
+        elif message.topic == topics.tf_static:
+            meta.tf.add_message(message.msg)
+        elif message.topic == topics.robot_description:
+            meta.robot_description = str(message.msg.data)
+        elif message.topic == topics.depth_units:
+            meta.depth_units = float(message.msg.data)
+    return meta
+
+
+def _add_camera_info(meta: _Metadata, msg: Any, where: str) -> None:
+    camera = CameraIntrinsics.from_camera_info(msg, where)
+    meta.camera_messages += 1
+    if meta.camera is None:
+        meta.camera = camera
+    elif (camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy, camera.distortion) != (
+        meta.camera.width,
+        meta.camera.height,
+        meta.camera.fx,
+        meta.camera.fy,
+        meta.camera.cx,
+        meta.camera.cy,
+        meta.camera.distortion,
+    ):
+        raise IngestError(
+            f"{where}: camera_info message {meta.camera_messages} differs from the first; "
+            "expected fixed intrinsics for the whole recording"
+        )
+
+
+def _require_camera(rec: Recording, topics: TopicChoice, meta: _Metadata) -> CameraIntrinsics:
+    if meta.camera is None:
+        raise IngestError(f"{rec.path}: topic {topics.camera_info} holds no camera_info message")
+    return meta.camera
+
+
+def _depth_scale(
+    settings: IngestSettings, meta: _Metadata, rec: Recording, topics: TopicChoice, encodings: set[str]
+) -> tuple[float, str]:
+    if settings.depth_scale is not None:
+        return settings.depth_scale, "settings"
+    if meta.depth_units is not None:
+        if not meta.depth_units > 0:
+            raise IngestError(f"{rec.path}: {topics.depth_units} is {meta.depth_units}; expected > 0")
+        return meta.depth_units, str(topics.depth_units)
+    encoding = min(encodings)
+    return default_depth_scale(encoding), f"default for {encoding}"
+
+
+def _stream_frames(
+    rec: Recording,
+    topics: TopicChoice,
+    camera: CameraIntrinsics,
+    frames: FrameWriter,
+    progress: Progress | None,
+) -> int:
+    info = rec.topics[topics.depth]
+    total = info.count or 0
+    seen = 0
+    for message in rec.messages([topics.depth]):
+        where = f"{rec.path}: {topics.depth} message {seen}"
+        depth, encoding = decode_depth(message.msg, info.msgtype, where)
+        if depth.shape != (camera.height, camera.width):
+            raise IngestError(
+                f"{where}: frame is {depth.shape[1]}x{depth.shape[0]} but {topics.camera_info} says "
+                f"{camera.width}x{camera.height}"
+            )
+        frames.add(
+            seen, stamp_ns(message.msg, message.log_time_ns), message.log_time_ns, depth, encoding, where
+        )
+        seen += 1
+        if progress is not None:
+            progress(seen, max(total, seen))
+    if seen == 0:
+        raise IngestError(f"{rec.path}: no depth frames on {topics.depth}; the recording is empty")
+    return seen
+
+
+def _robot_model(settings: IngestSettings, meta: _Metadata, rec: Recording) -> RobotModel:
+    frames = {"base_frame": settings.base_frame, "flange_frame": settings.flange_frame}
+    if settings.urdf is not None:
+        return RobotModel.from_urdf_file(settings.urdf, **frames)
+    if meta.robot_description:
+        return RobotModel.from_urdf_string(
+            meta.robot_description, source=f"{rec.path}: /robot_description", **frames
+        )
+    return RobotModel.builtin()
+
+
+def _hand_eye(
+    settings: IngestSettings, meta: _Metadata, camera: CameraIntrinsics, summary: IngestSummary
+) -> tuple[np.ndarray | None, str]:
+    if settings.flange_T_camera is not None:
+        return np.asarray(settings.flange_T_camera, dtype=np.float64).reshape(4, 4), "settings"
+    frame = camera.frame_id
+    if frame and frame in meta.tf.frames and settings.flange_frame in meta.tf.frames:
+        try:
+            return meta.tf.lookup(
+                settings.flange_frame, frame
+            ), f"/tf_static {settings.flange_frame} -> {frame}"
+        except RecordingError as exc:
+            summary.warnings.append(str(exc))
+    summary.warnings.append(
+        f"no flange_T_camera: none given and /tf_static has no chain {settings.flange_frame} -> "
+        f"{frame or '(camera_info has no frame_id)'}; poses.parquet holds base_T_flange only (calibrate, "
+        "or give --flange-T-camera)"
+    )
+    return None, "none"
+
+
+def _joint_table(
+    rec: Recording, topics: TopicChoice, meta: _Metadata, robot: RobotModel, summary: IngestSummary
+) -> tuple[np.ndarray, np.ndarray]:
+    if topics.joint_states is None or not meta.joints.stamps:
+        summary.warnings.append(
+            f"{rec.path}: no joint states (sensor_msgs/JointState); poses.parquet has no rows, so later "
+            "stages cannot place these frames"
+        )
+        return np.zeros(0, dtype=np.int64), np.zeros((0, len(robot.joint_names)))
+    return meta.joints.table(robot, f"{rec.path}: {topics.joint_states}")
+
+
+def _write_table(path: Path, table: pa.Table, metadata: dict[str, str] | None = None) -> None:
+    if metadata:
+        table = table.replace_schema_metadata({**(table.schema.metadata or {}), **metadata})
+    pq.write_table(table, path, compression="zstd")
+
+
+def _write_camera(
+    path: Path, camera: CameraIntrinsics, topics: TopicChoice, scale: float, scale_source: str
+) -> None:
+    model, params = camera.colmap_model()
+    row = {
+        **asdict(camera),
+        "distortion": list(camera.distortion),
+        "colmap_model": model,
+        "colmap_params": params,
+        "depth_scale": scale,
+        "depth_scale_source": scale_source,
+        "depth_topic": topics.depth,
+        "camera_info_topic": topics.camera_info,
+    }
+    _write_table(path, pa.Table.from_pylist([row]))
+
+
+def _write_joints(path: Path, robot: RobotModel, stamps: np.ndarray, positions: np.ndarray) -> None:
+    columns = {"stamp_ns": pa.array(stamps, pa.int64())}
+    for j, name in enumerate(robot.joint_names):
+        columns[name] = pa.array(positions[:, j], pa.float64())
+    _write_table(path, pa.table(columns), {"robot_model": robot.source})
+
+
+def _write_poses(
+    path: Path,
+    frame_stamps: list[int],
+    settings: IngestSettings,
+    robot: RobotModel,
+    stamps: np.ndarray,
+    positions: np.ndarray,
+    hand_eye: np.ndarray | None,
+) -> tuple[int, int]:
+    camera_stamps = np.asarray(frame_stamps, dtype=np.int64)
+    robot_stamps = camera_stamps + round(settings.time_offset_s * 1e9)
+    inside, q = interpolate(stamps, positions, robot_stamps)
+    base_T_flange = robot.fk(q) if len(q) else np.zeros((0, 4, 4))
+    columns: dict[str, pa.Array] = {
+        "index": pa.array(np.flatnonzero(inside), pa.int32()),
+        "stamp_ns": pa.array(camera_stamps[inside], pa.int64()),
+        "robot_stamp_ns": pa.array(robot_stamps[inside], pa.int64()),
+        "base_T_flange": pa.array(list(base_T_flange.reshape(-1, 16)), MATRIX),
+    }
+    if hand_eye is not None:
+        columns["base_T_camera"] = pa.array(list((base_T_flange @ hand_eye).reshape(-1, 16)), MATRIX)
+    else:
+        columns["base_T_camera"] = pa.nulls(len(q), MATRIX)
+    metadata = {"flange_T_camera": json.dumps(None if hand_eye is None else hand_eye.reshape(-1).tolist())}
+    _write_table(path, pa.table(columns), metadata)
+    return len(q), int(np.count_nonzero(~inside))
