@@ -264,7 +264,8 @@ class McapRecording(Recording):
             ch.topic: TopicInfo(ch.topic, self._types[cid], listed[ch.topic] if has_counts else None)
             for cid, ch in self._channels.items()
         }
-        self.format = fmt or "MCAP ({})".format(", ".join(sorted(encodings)) or "empty")
+        names = {"cdr": "ROS 2 CDR", "ros1": "ROS 1"}
+        self.format = fmt or "MCAP ({})".format(", ".join(sorted(names.get(e, e) for e in encodings)) or "empty")
         if stats is not None and stats.message_count:
             self.start_ns, self.end_ns = stats.message_start_time, stats.message_end_time
 

@@ -1,0 +1,115 @@
+"""Golden files: canonical JSON dumps of stage artefacts, and their regeneration.
+
+``python -m tests.golden_tool regenerate`` (``make golden``) re-runs the stages on the recordings in
+``tests/data/`` and rewrites ``tests/golden/``; review the diff before committing it.
+``python -m tests.golden_tool testdata`` rewrites the small recordings themselves (fixed seeds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import pyarrow.parquet as pq
+
+from cellscan.stages.ingest import IngestSettings, ingest
+
+TESTS = Path(__file__).resolve().parent
+DATA, GOLDEN = TESTS / "data", TESTS / "golden"
+RECORDINGS = {"plane_scan.mcap": "mcap-ros2", "plane_scan.bag": "ros1"}
+
+
+def _canonical(value: Any) -> Any:
+    if isinstance(value, bytes):
+        return "sha256:" + hashlib.sha256(value).hexdigest()
+    if isinstance(value, dict):
+        return {k: _canonical(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_canonical(v) for v in value]
+    return value
+
+
+def dump_parquet(path: Path) -> dict[str, Any]:
+    """Schema, our schema metadata and every row of a Parquet file; binary cells become hashes."""
+    table = pq.read_table(path)
+    metadata = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items() if not k.startswith(b"ARROW")}
+    return {
+        "schema": [[f.name, str(f.type)] for f in table.schema],
+        "metadata": metadata,
+        "rows": _canonical(table.to_pylist()),
+    }
+
+
+def dump_stage(stage_dir: Path, outputs: tuple[str, ...]) -> dict[str, Any]:
+    """Canonical dump of a stage folder: each Parquet output, and the manifest's counts and parameters."""
+    manifest = json.loads((stage_dir / "manifest.json").read_text())
+    out: dict[str, Any] = {name: dump_parquet(stage_dir / name) for name in outputs if name.endswith(".parquet")}
+    counts = {k: v for k, v in manifest["counts"].items() if k not in ("robot_model",)}
+    out["manifest"] = {"parameters": manifest["parameters"], "counts": counts, "warnings": manifest["warnings"]}
+    return out
+
+
+def ingest_dump(recording: Path) -> dict[str, Any]:
+    """Ingest a recording into a temporary folder and dump it."""
+    from cellscan.pipeline.runner import run_stage
+
+    with tempfile.TemporaryDirectory() as ws:
+        run_stage(Path(ws), "ingest", IngestSettings(), {"recording": recording})
+        return dump_stage(Path(ws) / "ingest", ("frames.parquet", "camera.parquet", "joints.parquet", "poses.parquet"))
+
+
+def assert_matches(actual: Any, expected: Any, where: str = "$") -> None:
+    """Compare dumps: exact for everything but floats, which may differ in the last bits (rel 1e-12)."""
+    if isinstance(expected, float) and isinstance(actual, float):
+        assert math.isclose(actual, expected, rel_tol=1e-12, abs_tol=1e-15), f"{where}: {actual} != {expected}"
+    elif isinstance(expected, dict) and isinstance(actual, dict):
+        assert sorted(actual) == sorted(expected), f"{where}: keys {sorted(actual)} != {sorted(expected)}"
+        for key in expected:
+            assert_matches(actual[key], expected[key], f"{where}.{key}")
+    elif isinstance(expected, list) and isinstance(actual, list):
+        assert len(actual) == len(expected), f"{where}: {len(actual)} items != {len(expected)}"
+        for i, (a, e) in enumerate(zip(actual, expected, strict=True)):
+            assert_matches(a, e, f"{where}[{i}]")
+    else:
+        assert actual == expected, f"{where}: {actual!r} != {expected!r}"
+
+
+def golden_path(recording: str) -> Path:
+    """Where the ingest golden of a tests/data recording lives."""
+    return GOLDEN / "ingest" / f"{recording.replace('.', '_')}.json"
+
+
+def regenerate() -> None:
+    """Rewrite every golden file from tests/data."""
+    for name in RECORDINGS:
+        path = golden_path(name)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(ingest_dump(DATA / name), indent=1, sort_keys=True) + "\n")
+        print(f"wrote {path.relative_to(TESTS.parent)}")
+
+
+def testdata() -> None:
+    """Rewrite the small recordings in tests/data (fixed seed)."""
+    from cellscan.recordings.synthetic import PlaneScanSpec, write_plane_scan
+
+    spec = PlaneScanSpec(frames=6, width=32, height=18, joint_rate_hz=90.0, seed=7)
+    for name, fmt in RECORDINGS.items():
+        (DATA / name).unlink(missing_ok=True)
+        write_plane_scan(DATA / name, spec, fmt)  # type: ignore[arg-type]
+        print(f"wrote {(DATA / name).relative_to(TESTS.parent)}")
+
+
+def main() -> None:
+    """Command line of the golden tool."""
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("what", choices=["regenerate", "testdata"])
+    {"regenerate": regenerate, "testdata": testdata}[parser.parse_args().what]()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,20 @@
+"""Golden-file tests: the artefacts of small recordings in tests/data are pinned in tests/golden."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from golden_tool import DATA, RECORDINGS, assert_matches, golden_path, ingest_dump
+
+
+@pytest.mark.parametrize("name", sorted(RECORDINGS))
+def test_ingest_matches_golden(name: str) -> None:
+    expected = json.loads(golden_path(name).read_text())
+    assert_matches(ingest_dump(DATA / name), expected)
+
+
+def test_formats_agree() -> None:
+    dumps = [json.loads(golden_path(n).read_text()) for n in sorted(RECORDINGS)]
+    for key in ("frames.parquet", "joints.parquet", "poses.parquet"):
+        assert dumps[0][key]["rows"] == dumps[1][key]["rows"]
