@@ -265,7 +265,8 @@ class McapRecording(Recording):
             for cid, ch in self._channels.items()
         }
         names = {"cdr": "ROS 2 CDR", "ros1": "ROS 1"}
-        self.format = fmt or "MCAP ({})".format(", ".join(sorted(names.get(e, e) for e in encodings)) or "empty")
+        labels = ", ".join(sorted(names.get(e, e) for e in encodings)) or "empty"
+        self.format = fmt or f"MCAP ({labels})"
         if stats is not None and stats.message_count:
             self.start_ns, self.end_ns = stats.message_start_time, stats.message_end_time
 

@@ -33,7 +33,8 @@ class JointTrajectory:
     def __post_init__(self) -> None:
         if self.positions.shape != (len(self.t_s), len(self.joint_names)):
             raise RecordingContentError(
-                f"trajectory: positions are {self.positions.shape}; expected ({len(self.t_s)}, {len(self.joint_names)})"
+                f"trajectory: positions are {self.positions.shape}; "
+                f"expected ({len(self.t_s)}, {len(self.joint_names)})"
             )
         if len(self.t_s) < 2 or not np.all(np.diff(self.t_s) > 0):
             raise RecordingContentError("trajectory: t_s must hold at least two strictly increasing times")
@@ -48,13 +49,17 @@ class JointTrajectory:
     def at(self, t_s: np.ndarray | float) -> np.ndarray:
         """Joint positions at times ``t_s`` (clamped to the ends), shape (..., J)."""
         t = np.atleast_1d(np.asarray(t_s, dtype=np.float64))
-        rows = np.column_stack([np.interp(t, self.t_s, self.positions[:, j]) for j in range(len(self.joint_names))])
+        rows = np.column_stack(
+            [np.interp(t, self.t_s, self.positions[:, j]) for j in range(len(self.joint_names))]
+        )
         return rows[0] if np.ndim(t_s) == 0 else rows
 
     def write(self, path: Path) -> None:
         """Write the trajectory as Parquet (atomically)."""
         columns = {"t_s": pa.array(self.t_s, pa.float64())}
-        columns.update({name: pa.array(self.positions[:, j], pa.float64()) for j, name in enumerate(self.joint_names)})
+        columns.update(
+            {name: pa.array(self.positions[:, j], pa.float64()) for j, name in enumerate(self.joint_names)}
+        )
         tmp = path.with_name(f".{path.name}.tmp")
         pq.write_table(pa.table(columns), tmp)
         tmp.replace(path)
@@ -72,7 +77,9 @@ class JointTrajectory:
             raise RecordingFormatError(f"{path}: cannot read the trajectory ({exc})") from exc
         names = [n for n in table.column_names if n != "t_s"]
         if "t_s" not in table.column_names or not names:
-            raise RecordingFormatError(f"{path}: expected a column t_s and one column per joint; found {table.column_names}")
+            raise RecordingFormatError(
+                f"{path}: expected a column t_s and one column per joint; found {table.column_names}"
+            )
         positions = np.column_stack([table.column(n).to_numpy().astype(np.float64) for n in names])
         try:
             return cls(tuple(names), table.column("t_s").to_numpy().astype(np.float64), positions)

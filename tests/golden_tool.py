@@ -17,7 +17,7 @@ from typing import Any
 
 import pyarrow.parquet as pq
 
-from cellscan.stages.ingest import IngestSettings, ingest
+from cellscan.stages.ingest import IngestSettings
 
 TESTS = Path(__file__).resolve().parent
 DATA, GOLDEN = TESTS / "data", TESTS / "golden"
