@@ -61,6 +61,7 @@ demo: setup
 ## bench: benchmarks; results in tests/bench/results/
 bench: setup
 	$(BIN)/python -m tests.bench.ingest_bench --out tests/bench/results/ingest.json
+	$(BIN)/python -m tests.bench.capture_bench --out tests/bench/results/capture.json
 
 ## golden: regenerate tests/golden/ from tests/data/ (review the diff before committing)
 golden: setup

@@ -1,8 +1,9 @@
-"""The built-in demo: simulate a scan, run every stage that exists, and check the result against truth.
+"""The built-in demo: simulate a scan of part A, run every stage that exists, check against the truth.
 
-Until the simulated cell and the merge and report stages land, the demo scans the table plane with the
-analytic simulator of :mod:`cellscan.recordings.synthetic` and checks ingest's poses and back-projected
-points against the simulator's truth.
+The simulated cell writes a recording and its ground truth; ingest turns the recording into
+artefacts; the check compares ingest's camera poses with the true ones and measures how far the
+back-projected points of every frame lie from the true part and table surfaces (before any merging,
+so the spread is the sensor's noise).
 """
 
 from __future__ import annotations
@@ -11,63 +12,85 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import open3d as o3d
 import pyarrow.parquet as pq
 
 from cellscan.pipeline.runner import StageRun, run_stage
 from cellscan.recordings.camera import CameraIntrinsics
-from cellscan.recordings.synthetic import PlaneScanSpec, PlaneScanTruth, write_plane_scan
+from cellscan.recordings.sim.scan import SimScanSpec, simulate_capture
+from cellscan.recordings.sim.truth import read_truth_poses, truth_dir
 from cellscan.stages.ingest import IngestSettings, read_depth
+
+POINTS_PER_FRAME = 4000  # the check samples points: distances to a mesh are costly, statistics need few
 
 
 @dataclass(frozen=True)
 class DemoResult:
-    """What the demo did and how close it came to the truth."""
+    """What the demo did and how close it came to the truth (distances in metres)."""
 
     recording: Path
+    frames: int
     ingest: StageRun
     pose_error_m: float
-    plane_mean_mm: float
-    plane_rms_mm: float
+    mean_m: float
+    rms_m: float
+    p95_m: float
     points: int
 
 
-def run_demo(ws: Path, spec: PlaneScanSpec) -> DemoResult:
-    """Simulate a scan into ``WS/recording``, ingest it, and compare with the simulator's truth."""
-    recording = ws / "recording" / "demo_scan"
+def run_demo(ws: Path, spec: SimScanSpec, max_frames: int | None) -> DemoResult:
+    """Simulate ``spec`` into ``WS/recording``, ingest it, and compare with the simulator's truth."""
+    recording = ws / "recording" / f"scan_{spec.scene}"
     recording.parent.mkdir(parents=True, exist_ok=True)
-    truth = write_plane_scan(recording, spec)
+    stats, _ = simulate_capture(recording, spec, max_frames=max_frames)
     run = run_stage(ws, "ingest", IngestSettings(), {"recording": recording})
-    pose_error, residuals = compare(ws / "ingest", truth)
+    pose_error = compare_poses(ws / "ingest", recording)
+    distances = surface_distances(ws / "ingest", truth_dir(recording) / "scene.ply", spec.seed)
     return DemoResult(
         recording=recording,
+        frames=stats.frames_written,
         ingest=run,
         pose_error_m=pose_error,
-        plane_mean_mm=float(residuals.mean() * 1e3),
-        plane_rms_mm=float(np.sqrt(np.mean(residuals**2)) * 1e3),
-        points=len(residuals),
+        mean_m=float(distances.mean()),
+        rms_m=float(np.sqrt(np.mean(distances**2))),
+        p95_m=float(np.percentile(distances, 95)),
+        points=len(distances),
     )
 
 
-def compare(ingest_dir: Path, truth: PlaneScanTruth) -> tuple[float, np.ndarray]:
-    """Largest pose error against truth (m) and every point's height above the true table (m)."""
-    camera_row = pq.read_table(ingest_dir / "camera.parquet").to_pylist()[0]
-    camera = CameraIntrinsics(
-        **{
-            k: camera_row[k]
-            for k in ("width", "height", "fx", "fy", "cx", "cy", "distortion_model", "frame_id")
-        },
-        distortion=tuple(camera_row["distortion"]),
-    )
+def compare_poses(ingest_dir: Path, recording: Path) -> float:
+    """Largest element-wise difference between ingest's and the true base_T_camera."""
+    stamps, true_poses = read_truth_poses(recording)
+    poses = pq.read_table(ingest_dir / "poses.parquet")
+    by_stamp = dict(zip(stamps.tolist(), true_poses, strict=True))
+    ours = np.array(poses.column("base_T_camera").to_pylist()).reshape(-1, 4, 4)
+    theirs = np.array([by_stamp[s] for s in poses.column("stamp_ns").to_pylist()])
+    return float(np.abs(ours - theirs).max())
+
+
+def _camera(ingest_dir: Path) -> tuple[CameraIntrinsics, float]:
+    row = pq.read_table(ingest_dir / "camera.parquet").to_pylist()[0]
+    keys = ("width", "height", "fx", "fy", "cx", "cy", "distortion_model", "frame_id")
+    return CameraIntrinsics(**{k: row[k] for k in keys}, distortion=tuple(row["distortion"])), row[
+        "depth_scale"
+    ]
+
+
+def surface_distances(ingest_dir: Path, scene: Path, seed: int) -> np.ndarray:
+    """Distance (m) from a sample of every frame's back-projected points to the true scene surface."""
+    camera, scale = _camera(ingest_dir)
     poses = pq.read_table(ingest_dir / "poses.parquet").to_pylist()
-    frames = pq.ParquetFile(ingest_dir / "frames.parquet")
     by_index = {p["index"]: np.asarray(p["base_T_camera"]).reshape(4, 4) for p in poses}
-    pose_error, residuals = 0.0, []
-    for batch in frames.iter_batches(batch_size=16):
+    rng = np.random.default_rng(seed)
+    sampled = []
+    for batch in pq.ParquetFile(ingest_dir / "frames.parquet").iter_batches(batch_size=16):
         for row in batch.to_pylist():
+            points = camera.backproject(read_depth(row) * scale)
+            pick = rng.choice(len(points), size=min(POINTS_PER_FRAME, len(points)), replace=False)
             base_T_camera = by_index[row["index"]]
-            pose_error = max(
-                pose_error, float(np.abs(base_T_camera - truth.base_T_camera[row["index"]]).max())
-            )
-            points = camera.backproject(read_depth(row) * camera_row["depth_scale"])
-            residuals.append(points @ base_T_camera[2, :3] + base_T_camera[2, 3] - truth.table_z_m)
-    return pose_error, np.concatenate(residuals)
+            sampled.append(points[pick] @ base_T_camera[:3, :3].T + base_T_camera[:3, 3])
+    mesh = o3d.t.geometry.TriangleMesh.from_legacy(o3d.io.read_triangle_mesh(scene))
+    raycast = o3d.t.geometry.RaycastingScene()
+    raycast.add_triangles(mesh)
+    query = o3d.core.Tensor.from_numpy(np.concatenate(sampled).astype(np.float32))
+    return np.asarray(raycast.compute_distance(query).numpy(), dtype=np.float64)

@@ -37,7 +37,9 @@ def _canonical(value: Any) -> Any:
 def dump_parquet(path: Path) -> dict[str, Any]:
     """Schema, our schema metadata and every row of a Parquet file; binary cells become hashes."""
     table = pq.read_table(path)
-    metadata = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items() if not k.startswith(b"ARROW")}
+    metadata = {
+        k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items() if not k.startswith(b"ARROW")
+    }
     return {
         "schema": [[f.name, str(f.type)] for f in table.schema],
         "metadata": metadata,
@@ -48,9 +50,15 @@ def dump_parquet(path: Path) -> dict[str, Any]:
 def dump_stage(stage_dir: Path, outputs: tuple[str, ...]) -> dict[str, Any]:
     """Canonical dump of a stage folder: each Parquet output, and the manifest's counts and parameters."""
     manifest = json.loads((stage_dir / "manifest.json").read_text())
-    out: dict[str, Any] = {name: dump_parquet(stage_dir / name) for name in outputs if name.endswith(".parquet")}
+    out: dict[str, Any] = {
+        name: dump_parquet(stage_dir / name) for name in outputs if name.endswith(".parquet")
+    }
     counts = {k: v for k, v in manifest["counts"].items() if k not in ("robot_model",)}
-    out["manifest"] = {"parameters": manifest["parameters"], "counts": counts, "warnings": manifest["warnings"]}
+    out["manifest"] = {
+        "parameters": manifest["parameters"],
+        "counts": counts,
+        "warnings": manifest["warnings"],
+    }
     return out
 
 
@@ -60,13 +68,17 @@ def ingest_dump(recording: Path) -> dict[str, Any]:
 
     with tempfile.TemporaryDirectory() as ws:
         run_stage(Path(ws), "ingest", IngestSettings(), {"recording": recording})
-        return dump_stage(Path(ws) / "ingest", ("frames.parquet", "camera.parquet", "joints.parquet", "poses.parquet"))
+        return dump_stage(
+            Path(ws) / "ingest", ("frames.parquet", "camera.parquet", "joints.parquet", "poses.parquet")
+        )
 
 
 def assert_matches(actual: Any, expected: Any, where: str = "$") -> None:
     """Compare dumps: exact for everything but floats, which may differ in the last bits (rel 1e-12)."""
     if isinstance(expected, float) and isinstance(actual, float):
-        assert math.isclose(actual, expected, rel_tol=1e-12, abs_tol=1e-15), f"{where}: {actual} != {expected}"
+        assert math.isclose(actual, expected, rel_tol=1e-12, abs_tol=1e-15), (
+            f"{where}: {actual} != {expected}"
+        )
     elif isinstance(expected, dict) and isinstance(actual, dict):
         assert sorted(actual) == sorted(expected), f"{where}: keys {sorted(actual)} != {sorted(expected)}"
         for key in expected:

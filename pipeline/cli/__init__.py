@@ -6,6 +6,7 @@ import logging
 
 import click
 
+from cellscan.pipeline.cli.capture import capture_command
 from cellscan.pipeline.cli.demo import demo
 from cellscan.pipeline.cli.ingest import ingest
 from cellscan.pipeline.cli.inspect import inspect
@@ -26,6 +27,7 @@ def cli(verbose: int, quiet: bool) -> None:
     Start with:
       cellscan inspect RECORDING        what is in a recording, and what ingest would use
       cellscan ingest RECORDING -o WS   frames, camera, joints and poses into WS/ingest/
+      cellscan capture -o REC           record a scan (simulated cell, replay, or RealSense + ABB)
       cellscan demo -o WS               simulate a scan and run every stage on it
     """
     level = logging.WARNING if quiet else logging.DEBUG if verbose > 1 else logging.INFO
@@ -36,6 +38,7 @@ def cli(verbose: int, quiet: bool) -> None:
 cli.add_command(inspect)
 cli.add_command(ingest)
 cli.add_command(demo)
+cli.add_command(capture_command)
 
 
 def main() -> None:

@@ -3,37 +3,50 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal, get_args
 
 import click
 
 from cellscan.pipeline.cli.options import echo, library_errors, workspace_option
 from cellscan.pipeline.demo import run_demo
-from cellscan.recordings.synthetic import PlaneScanSpec
+from cellscan.recordings.sim.depth_camera import DepthNoiseModel
+from cellscan.recordings.sim.scan import SimScanSpec
+
+Preset = Literal["d415", "paper", "exact"]
 
 
 @click.command()
 @workspace_option
-@click.option("--frames", default=60, show_default=True, help="Depth frames to simulate (30 fps).")
-@click.option("--width", default=424, show_default=True, help="Depth image width (height follows 16:9-ish).")
+@click.option("--scene", default="part_a", show_default=True, help="Simulated part.")
+@click.option(
+    "--frames", default=150, show_default=True, help="Frames to simulate (30 fps); 0: the whole scan."
+)
+@click.option("--resolution", default="848x480", show_default=True, help="Depth resolution.")
+@click.option(
+    "--noise", type=click.Choice(get_args(Preset)), default="d415", show_default=True, help="Depth noise."
+)
 @click.option("--seed", default=0, show_default=True, help="Noise seed.")
 @library_errors
-def demo(ws: Path, frames: int, width: int, seed: int) -> None:
-    """Simulate a scan of the table plane, run every stage on it, and check against the truth.
+def demo(ws: Path, scene: str, frames: int, resolution: str, noise: Preset, seed: int) -> None:
+    """Simulate a scan of a part, run every stage on it, and check the result against the truth.
 
     \b
     Example:
       cellscan demo -o demo-ws
     """
-    spec = PlaneScanSpec(frames=frames, width=width, height=round(width * 480 / 848), seed=seed)
-    result = run_demo(ws, spec)
+    width, height = (int(v) for v in resolution.split("x"))
+    noise_model = DepthNoiseModel.preset(noise)
+    spec = SimScanSpec(scene=scene, width=width, height=height, noise=noise_model, seed=seed)
+    result = run_demo(ws, spec, frames or None)
     c = result.ingest.manifest["counts"]
-    echo(f"simulated: {result.recording} ({frames} frames {spec.width}x{spec.height}, D415 noise model)")
+    echo(f"simulated: {result.recording} ({result.frames} frames {width}x{height} of {scene}, {noise} noise)")
     echo(
         f"ingest:    {c['frames']} frames, {c['joint_samples']} joint samples, {c['poses']} poses "
         f"-> {ws / 'ingest'}"
     )
-    echo(f"check:     camera poses match the simulator's within {result.pose_error_m:.1e} m")
+    echo(f"check:     camera poses match the simulator's truth within {result.pose_error_m:.1e} m")
     echo(
-        f"check:     {result.points} back-projected points lie on the true table plane: "
-        f"mean {result.plane_mean_mm:+.3f} mm, rms {result.plane_rms_mm:.3f} mm (sensor noise, unmerged)"
+        f"check:     {result.points} sampled points from the frames lie off the true surface by "
+        f"mean {result.mean_m * 1e3:.3f} mm, rms {result.rms_m * 1e3:.3f} mm, "
+        f"p95 {result.p95_m * 1e3:.3f} mm (single frames, not merged)"
     )

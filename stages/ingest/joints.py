@@ -8,16 +8,8 @@ from typing import Any
 import numpy as np
 
 from cellscan.recordings.robot import RobotModel
+from cellscan.recordings.stamps import stamp_ns
 from cellscan.stages.errors import IngestError
-
-
-def stamp_ns(msg: Any, log_time_ns: int) -> int:
-    """Header stamp in ns, or the log time when the header is unset (zero)."""
-    header = getattr(msg, "header", None)
-    if header is None:
-        return log_time_ns
-    ns = int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
-    return ns if ns > 0 else log_time_ns
 
 
 @dataclass

@@ -22,11 +22,12 @@ from cellscan.recordings.depth import decode_depth, default_depth_scale
 from cellscan.recordings.errors import RecordingError
 from cellscan.recordings.reader import Recording, open_recording
 from cellscan.recordings.robot import RobotModel
+from cellscan.recordings.stamps import stamp_ns
 from cellscan.recordings.tf import TransformTree
 from cellscan.recordings.topics import TopicChoice, TopicOverrides, choose_topics
 from cellscan.stages.errors import IngestError
 from cellscan.stages.ingest.frames import FrameWriter
-from cellscan.stages.ingest.joints import JointSamples, interpolate, stamp_ns
+from cellscan.stages.ingest.joints import JointSamples, interpolate
 
 Progress = Callable[[int, int], None]
 """Called with (frames done, frames in the recording) as frames stream."""

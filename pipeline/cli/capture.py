@@ -1,0 +1,255 @@
+"""``cellscan capture``: drive a camera and a robot together and record a scan."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any, Literal, get_args
+
+import click
+import numpy as np
+
+from cellscan.pipeline.cli.options import echo, library_errors, progress_bar, warn
+from cellscan.pipeline.config import parse_transform
+from cellscan.pipeline.errors import ConfigError
+from cellscan.recordings.capture import CaptureSettings, CaptureStats, capture
+from cellscan.recordings.drivers.base import CameraDriver, RobotDriver
+from cellscan.recordings.robot import RobotModel
+from cellscan.recordings.scenes import SCENES
+from cellscan.recordings.sim.cell import KinematicErrors
+from cellscan.recordings.sim.depth_camera import DepthNoiseModel
+from cellscan.recordings.sim.scan import SimScanSpec, simulate_capture
+from cellscan.recordings.trajectory import JointTrajectory
+from cellscan.recordings.writer import Format, RecordingWriter
+
+Source = Literal["sim", "replay", "realsense", "abb"]
+
+
+def _resolution(text: str) -> tuple[int, int]:
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError as exc:
+        raise ConfigError(f"--resolution: {text!r}; expected WIDTHxHEIGHT such as 848x480") from exc
+    return width, height
+
+
+def _numbers(text: str | None, n: int, option: str) -> tuple[float, ...]:
+    if text is None:
+        return (0.0,) * n
+    try:
+        values = tuple(float(v) for v in text.replace(",", " ").split())
+    except ValueError as exc:
+        raise ConfigError(f"{option}: {text!r} is not a list of numbers") from exc
+    if len(values) != n:
+        raise ConfigError(f"{option}: expected {n} numbers, got {len(values)}")
+    return values
+
+
+def _report(stats: CaptureStats, out: Path) -> None:
+    if stats.frames_dropped:
+        warn(f"{stats.frames_dropped} frames dropped: the writer fell behind the camera")
+    echo(
+        f"capture: {stats.frames_written} frames, {stats.joint_samples} joint samples, "
+        f"{stats.frames_dropped} dropped, {stats.device_gaps} device gaps, {stats.seconds:.1f} s -> {out}"
+    )
+
+
+def _sim(out: Path, fmt: Format, trajectory: JointTrajectory | None, opts: dict[str, Any]) -> None:
+    width, height = _resolution(opts["resolution"])
+    noise = DepthNoiseModel.preset(opts["noise"])
+    errors = KinematicErrors(
+        joint_offsets_rad=_numbers(opts["joint_offsets"], 6, "--joint-offsets"),
+        link_length_errors_m=_numbers(opts["link_errors"], 6, "--link-errors"),
+        time_offset_s=opts["time_offset"],
+    )
+    spec = SimScanSpec(
+        scene=opts["scene"],
+        kind=opts["kind"],
+        width=width,
+        height=height,
+        fps=opts["fps"],
+        noise=noise,
+        errors=errors,
+        seed=opts["seed"],
+        pace=opts["pace"],
+    )
+    if opts["hand_eye"]:
+        hand_eye = np.array(parse_transform(opts["hand_eye"], "--hand-eye")).reshape(4, 4)
+        spec = dataclasses.replace(spec, flange_T_camera=hand_eye)
+    with progress_bar("capture") as progress:
+        stats, truth = simulate_capture(
+            out,
+            spec,
+            fmt,
+            trajectory=trajectory,
+            max_frames=opts["max_frames"],
+            on_frame=lambda s: progress(s.frames_written, s.frames_written),
+        )
+    _report(stats, out)
+    echo(f"truth:   {truth}")
+
+
+def _real_drivers(camera: Source, robot: Source, opts: dict[str, Any]) -> tuple[CameraDriver, RobotDriver]:
+    if camera == "replay" and robot == "replay":
+        from cellscan.recordings.drivers.replay import ReplayCamera, ReplayClock, ReplayRobot
+
+        if opts["replay"] is None:
+            raise ConfigError("--camera replay needs --replay RECORDING")
+        clock = ReplayClock("fast" if opts["pace"] == "fast" else "recorded")
+        return ReplayCamera(opts["replay"], clock), ReplayRobot(opts["replay"], clock)
+    if camera == "realsense" and robot == "abb":
+        from cellscan.recordings.drivers.abb import AbbConfig, AbbRobot
+        from cellscan.recordings.drivers.realsense import RealSenseCamera, RealSenseConfig
+
+        width, height = _resolution(opts["resolution"])
+        cam = RealSenseCamera(RealSenseConfig(width=width, height=height, fps=int(opts["fps"])))
+        return cam, AbbRobot(AbbConfig(rws_url=opts["robot_url"]))
+    raise ConfigError(
+        f"--camera {camera} with --robot {robot}: "
+        "expected sim with sim, replay with replay, or realsense with abb"
+    )
+
+
+def _hardware(
+    out: Path,
+    fmt: Format,
+    trajectory: JointTrajectory | None,
+    camera: Source,
+    robot: Source,
+    opts: dict[str, Any],
+) -> None:
+    cam, arm = _real_drivers(camera, robot, opts)
+    model = RobotModel.builtin()
+    if trajectory is None:
+        if camera != "replay":
+            raise ConfigError("--trajectory is required with real drivers")
+        trajectory = JointTrajectory(model.joint_names, np.array([0.0, 1.0]), np.zeros((2, 6)))
+    hand_eye = (
+        np.array(parse_transform(opts["hand_eye"], "--hand-eye")).reshape(4, 4) if opts["hand_eye"] else None
+    )
+    settings = CaptureSettings(
+        queue_size=opts["queue"], drop_when_full=opts["pace"] != "fast", flange_T_camera=hand_eye
+    )
+    with RecordingWriter(out, fmt) as writer, cam, arm, progress_bar("capture") as progress:
+        stats = capture(
+            cam,
+            arm,
+            trajectory,
+            writer,
+            model,
+            settings,
+            lambda s: progress(s.frames_written, s.frames_written),
+        )
+    _report(stats, out)
+
+
+@click.command("capture")
+@click.option(
+    "-o",
+    "--output",
+    "out",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="Recording to write (must not exist).",
+)
+@click.option(
+    "--camera",
+    type=click.Choice(get_args(Source)[:3]),
+    default="sim",
+    show_default=True,
+    help="Camera driver.",
+)
+@click.option(
+    "--robot",
+    type=click.Choice(["sim", "replay", "abb"]),
+    default="sim",
+    show_default=True,
+    help="Robot driver.",
+)
+@click.option(
+    "--trajectory",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="Joint trajectory (Parquet: t_s + one column per joint); default: scripted for --scene.",
+)
+@click.option(
+    "--format",
+    "fmt",
+    type=click.Choice(get_args(Format)),
+    default="ros2-mcap",
+    show_default=True,
+    help="Recording format.",
+)
+@click.option(
+    "--scene", type=click.Choice(SCENES), default="part_a", show_default=True, help="Simulated scene."
+)
+@click.option(
+    "--kind",
+    type=click.Choice(["arc", "raster", "calibration"]),
+    default="arc",
+    show_default=True,
+    help="Scripted trajectory.",
+)
+@click.option(
+    "--resolution", default="848x480", show_default=True, help="Depth resolution (848x480 or 1280x720)."
+)
+@click.option("--fps", type=float, default=30.0, show_default=True, help="Camera frame rate.")
+@click.option(
+    "--noise",
+    type=click.Choice(["d415", "paper", "exact"]),
+    default="d415",
+    show_default=True,
+    help="Simulated depth noise preset.",
+)
+@click.option("--joint-offsets", help="Simulated joint offsets, 6 numbers (rad).")
+@click.option("--link-errors", help="Simulated link-length errors, 6 numbers (m).")
+@click.option(
+    "--time-offset",
+    type=float,
+    default=0.0,
+    show_default=True,
+    help="Simulated robot-minus-camera clock offset (s).",
+)
+@click.option(
+    "--hand-eye", help="flange_T_camera: 'x,y,z,roll,pitch,yaw' (sim truth / written to /tf_static)."
+)
+@click.option(
+    "--pace",
+    type=click.Choice(["fast", "realtime"]),
+    default="fast",
+    show_default=True,
+    help="Sim/replay pacing.",
+)
+@click.option("--max-frames", type=int, help="Stop the simulated scan after this many frames.")
+@click.option(
+    "--replay",
+    type=click.Path(exists=True, path_type=Path),
+    help="Recording played by --camera/--robot replay.",
+)
+@click.option(
+    "--robot-url", default="http://192.168.125.1", show_default=True, help="ABB controller RWS address."
+)
+@click.option(
+    "--queue", type=int, default=64, show_default=True, help="Frame queue size before frames are dropped."
+)
+@click.option("--seed", type=int, default=0, show_default=True, help="Simulation seed.")
+@library_errors
+def capture_command(
+    out: Path, camera: Source, robot: Source, trajectory: Path | None, fmt: Format, **opts: Any
+) -> None:
+    """Record a scan: the robot executes a trajectory while the camera streams.
+
+    Everything is written as it arrives (standard ROS types, /robot_description, the hand-eye in
+    /tf_static, capture counts on /cellscan/capture). With --camera sim --robot sim the simulated cell
+    renders the scene and writes its ground truth to OUTPUT.truth/.
+
+    \b
+    Examples:
+      cellscan capture -o scan_a --scene part_a
+      cellscan capture -o calib.mcap --format mcap-ros2 --scene table --kind calibration
+      cellscan capture -o copy.bag --format ros1 --camera replay --robot replay --replay scan_a
+    """
+    traj = JointTrajectory.read(trajectory) if trajectory else None
+    if camera == "sim" and robot == "sim":
+        _sim(out, fmt, traj, opts)
+    else:
+        _hardware(out, fmt, traj, camera, robot, opts)

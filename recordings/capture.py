@@ -1,0 +1,254 @@
+"""Capture: run a camera driver and a robot driver together and record everything as it arrives.
+
+Two producer threads (camera frames, joint states) feed one bounded queue; a writer thread drains it
+into a :class:`~cellscan.recordings.writer.RecordingWriter`. Memory is bounded by the queue. In real
+time, a camera frame that finds the queue full is dropped and counted (the camera would not wait
+either); joint states are small and always wait. In simulated "fast" time nothing is dropped: the
+producers wait for the writer instead. The counts go into the recording (``/cellscan/capture``, a
+JSON ``std_msgs/String`` written last) and on screen.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from cellscan.recordings.drivers.base import CameraDriver, DepthFrame, JointSample, RobotDriver
+from cellscan.recordings.robot import RobotModel
+from cellscan.recordings.trajectory import JointTrajectory
+from cellscan.recordings.writer import RecordingWriter
+
+DEPTH_TOPIC = "/camera/camera/depth/image_rect_raw"
+INFO_TOPIC = "/camera/camera/depth/camera_info"
+STATS_TOPIC = "/cellscan/capture"
+CAMERA_LINK = "camera_link"
+_DONE = object()
+
+
+@dataclass
+class CaptureStats:
+    """What a capture did.
+
+    Attributes:
+        frames_received: Frames the camera driver delivered.
+        frames_written: Frames written to the recording.
+        frames_dropped: Frames dropped because the writer fell behind (queue full).
+        device_gaps: Frames the device itself skipped (gaps in its frame counter).
+        joint_samples: Joint states written.
+        seconds: Wall-clock duration.
+        max_queue: Largest queue fill seen.
+    """
+
+    frames_received: int = 0
+    frames_written: int = 0
+    frames_dropped: int = 0
+    device_gaps: int = 0
+    joint_samples: int = 0
+    seconds: float = 0.0
+    max_queue: int = 0
+
+
+@dataclass(frozen=True)
+class CaptureSettings:
+    """How to capture.
+
+    Attributes:
+        queue_size: Bound of the frame queue (frames).
+        drop_when_full: Drop camera frames when the queue is full (real time) instead of waiting.
+        flange_T_camera: Hand-eye written to /tf_static (tool0 -> camera optical frame); None: omitted.
+        flange_frame: Robot flange frame name.
+    """
+
+    queue_size: int = 64
+    drop_when_full: bool = True
+    flange_T_camera: np.ndarray | None = None
+    flange_frame: str = "tool0"
+
+
+@dataclass
+class _Shared:
+    """State shared by the capture threads."""
+
+    items: queue.Queue[Any]
+    stats: CaptureStats = field(default_factory=CaptureStats)
+    errors: list[BaseException] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+def _camera_loop(
+    camera: CameraDriver, shared: _Shared, settings: CaptureSettings, stop: threading.Event
+) -> None:
+    last_sequence: int | None = None
+    for frame in camera.frames():
+        if stop.is_set():
+            break
+        with shared.lock:
+            shared.stats.frames_received += 1
+            if last_sequence is not None and frame.sequence > last_sequence + 1:
+                shared.stats.device_gaps += frame.sequence - last_sequence - 1
+        last_sequence = frame.sequence
+        if settings.drop_when_full:
+            try:
+                shared.items.put_nowait(frame)
+            except queue.Full:
+                with shared.lock:
+                    shared.stats.frames_dropped += 1
+        else:
+            shared.items.put(frame)
+
+
+def _robot_loop(robot: RobotDriver, shared: _Shared) -> None:
+    for sample in robot.joint_states():
+        shared.items.put(sample)
+
+
+def _guard(target: Callable[..., None], shared: _Shared, *args: Any) -> Callable[[], None]:
+    """Run a thread body, keep its exception for the main thread, and always signal completion."""
+
+    def run() -> None:
+        try:
+            target(*args)
+        except BaseException as exc:  # re-raised in the main thread
+            shared.errors.append(exc)
+        finally:
+            shared.items.put(_DONE)
+
+    return run
+
+
+class _Writer:
+    """Writes queue items as ROS messages."""
+
+    def __init__(self, writer: RecordingWriter, camera: CameraDriver, robot: RobotDriver) -> None:
+        self.writer, self.camera, self.joint_names = writer, camera, robot.joint_names
+        intr = camera.intrinsics
+        self.k = np.array([[intr.fx, 0.0, intr.cx], [0.0, intr.fy, intr.cy], [0.0, 0.0, 1.0]])
+
+    def write(self, item: DepthFrame | JointSample) -> None:
+        if isinstance(item, DepthFrame):
+            intr = self.camera.intrinsics
+            self.writer.write_camera_info(
+                INFO_TOPIC,
+                item.stamp_ns,
+                width=intr.width,
+                height=intr.height,
+                K=self.k,
+                D=intr.distortion,
+                distortion_model=intr.distortion_model,
+                frame_id=intr.frame_id,
+            )
+            self.writer.write_depth(DEPTH_TOPIC, item.stamp_ns, item.depth, frame_id=intr.frame_id)
+        else:
+            self.writer.write_joint_state(
+                "/joint_states", item.stamp_ns, self.joint_names, item.positions.tolist()
+            )
+
+
+def write_static(
+    writer: RecordingWriter,
+    robot_model: RobotModel,
+    camera: CameraDriver,
+    settings: CaptureSettings,
+    stamp_ns: int,
+) -> None:
+    """Write /robot_description, the hand-eye in /tf_static and the depth units option."""
+    writer.write_string("/robot_description", stamp_ns, robot_model.urdf_text)
+    if settings.flange_T_camera is not None:
+        chain = [(settings.flange_frame, camera.intrinsics.frame_id, settings.flange_T_camera)]
+        writer.write_tf(stamp_ns, chain, static=True)
+
+
+def capture(
+    camera: CameraDriver,
+    robot: RobotDriver,
+    trajectory: JointTrajectory,
+    writer: RecordingWriter,
+    robot_model: RobotModel,
+    settings: CaptureSettings = CaptureSettings(),
+    on_frame: Callable[[CaptureStats], None] | None = None,
+) -> CaptureStats:
+    """Execute ``trajectory`` while recording the camera and the joint states.
+
+    Args:
+        camera: A started camera driver.
+        robot: A started robot driver.
+        trajectory: What the robot executes.
+        writer: The open recording.
+        robot_model: Written as /robot_description.
+        settings: Queue and hand-eye settings.
+        on_frame: Called from the writer loop after each written frame (progress).
+
+    Returns:
+        The counts, also written to the recording on ``/cellscan/capture``.
+    """
+    shared = _Shared(items=queue.Queue(maxsize=settings.queue_size))
+    stop = threading.Event()
+    t0 = time.perf_counter()
+    robot.execute(trajectory)
+    threads = [
+        threading.Thread(target=_guard(_camera_loop, shared, camera, shared, settings, stop), name="camera"),
+        threading.Thread(target=_guard(_robot_loop, shared, robot, shared), name="robot"),
+    ]
+    for thread in threads:
+        thread.start()
+    out = _Writer(writer, camera, robot)
+    try:
+        last_stamp = _drain(
+            shared, out, lambda stamp: write_static(writer, robot_model, camera, settings, stamp), on_frame
+        )
+    finally:
+        stop.set()
+        camera.stop()
+        robot.stop()
+        _drain_rest(shared, threads)
+    if shared.errors:
+        raise shared.errors[0]
+    shared.stats.seconds = round(time.perf_counter() - t0, 3)
+    writer.write_string(STATS_TOPIC, last_stamp, json.dumps(asdict(shared.stats), sort_keys=True))
+    return shared.stats
+
+
+def _drain(
+    shared: _Shared,
+    out: _Writer,
+    write_first: Callable[[int], None],
+    on_frame: Callable[[CaptureStats], None] | None,
+) -> int:
+    """Write queue items until both producers are done; return the last stamp written."""
+    done, last = 0, -1
+    while done < 2:
+        shared.stats.max_queue = max(shared.stats.max_queue, shared.items.qsize())
+        item = shared.items.get()
+        if item is _DONE:
+            done += 1
+            if shared.errors:
+                break
+            continue
+        if last < 0:
+            write_first(item.stamp_ns)
+        out.write(item)
+        last = max(last, item.stamp_ns)
+        if isinstance(item, DepthFrame):
+            shared.stats.frames_written += 1
+            if on_frame is not None:
+                on_frame(shared.stats)
+        else:
+            shared.stats.joint_samples += 1
+    return max(last, 0)
+
+
+def _drain_rest(shared: _Shared, threads: list[threading.Thread]) -> None:
+    """Unblock and join producers after an error or the end (they may wait on a full queue)."""
+    while any(t.is_alive() for t in threads):
+        with contextlib.suppress(queue.Empty):
+            shared.items.get(timeout=0.05)
+    for thread in threads:
+        thread.join()
