@@ -10,7 +10,7 @@ CONFIG_ARG := $(if $(CONFIG),--config $(CONFIG),)
 DEMO_WS ?= demo-ws
 MYPY_SHIM := .mypy_shim
 
-.PHONY: setup test test-fast lint format ingest inspect demo bench golden clean
+.PHONY: setup test test-fast lint format ingest inspect capture scans scenes demo bench golden clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -52,6 +52,25 @@ ingest: setup
 inspect: setup
 	@test -n "$(REC)" || (echo "usage: make inspect REC=<recording>" >&2; exit 2)
 	$(BIN)/cellscan inspect $(REC) $(ARGS)
+
+## capture: make capture OUT=scan [SCENE=part_a] [ARGS="--resolution 1280x720 --format ros1"]
+OUT ?=
+SCENE ?= part_a
+capture: setup
+	@test -n "$(OUT)" || (echo "usage: make capture OUT=<recording> [SCENE=part_a] [ARGS=...]" >&2; exit 2)
+	$(BIN)/cellscan capture -o $(OUT) --scene $(SCENE) $(ARGS)
+
+## scans: full simulated scans of parts A-D and a calibration run (fixed seeds) into scans/
+SCANS ?= scans
+scans: setup
+	mkdir -p $(SCANS)
+	for p in part_a part_b part_c part_d; do \
+	  test -e $(SCANS)/$$p || $(BIN)/cellscan capture -o $(SCANS)/$$p --scene $$p --seed 1 $(ARGS) || exit 1; done
+	test -e $(SCANS)/calibration || $(BIN)/cellscan capture -o $(SCANS)/calibration --scene table --kind calibration --seed 1 $(ARGS)
+
+## scenes: regenerate the shipped scene STLs from code (review the diff)
+scenes: setup
+	$(BIN)/python -c "from cellscan.recordings.scenes import write_all, scene_path; write_all(scene_path('table').parent)"
 
 ## demo: write the built-in demo recording, then run every stage that exists on it
 demo: setup

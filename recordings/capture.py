@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from cellscan.recordings.drivers.base import CameraDriver, DepthFrame, JointSample, RobotDriver
+from cellscan.recordings.errors import RecordingContentError
 from cellscan.recordings.robot import RobotModel
 from cellscan.recordings.trajectory import JointTrajectory
 from cellscan.recordings.writer import RecordingWriter
@@ -213,6 +214,11 @@ def capture(
         raise shared.errors[0]
     shared.stats.seconds = round(time.perf_counter() - t0, 3)
     writer.write_string(STATS_TOPIC, last_stamp, json.dumps(asdict(shared.stats), sort_keys=True))
+    if shared.stats.frames_written == 0:
+        raise RecordingContentError(
+            f"{writer.path}: capture wrote no depth frame ({shared.stats.frames_received} received, "
+            f"{shared.stats.frames_dropped} dropped); the recording holds no scan"
+        )
     return shared.stats
 
 

@@ -11,6 +11,7 @@ import argparse
 import hashlib
 import json
 import math
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -21,7 +22,8 @@ from cellscan.stages.ingest import IngestSettings
 
 TESTS = Path(__file__).resolve().parent
 DATA, GOLDEN = TESTS / "data", TESTS / "golden"
-RECORDINGS = {"plane_scan.mcap": "mcap-ros2", "plane_scan.bag": "ros1"}
+RECORDINGS = {"plane_scan.mcap": "mcap-ros2", "plane_scan.bag": "ros1", "sim_part_a.mcap": "mcap-ros2"}
+SIM_RECORDINGS = {"sim_part_a.mcap"}
 
 
 def _canonical(value: Any) -> Any:
@@ -107,12 +109,18 @@ def regenerate() -> None:
 
 def testdata() -> None:
     """Rewrite the small recordings in tests/data (fixed seed)."""
+    from cellscan.recordings.sim.scan import SimScanSpec, simulate_capture
+    from cellscan.recordings.sim.truth import truth_dir
     from cellscan.recordings.synthetic import PlaneScanSpec, write_plane_scan
 
     spec = PlaneScanSpec(frames=6, width=32, height=18, joint_rate_hz=90.0, seed=7)
     for name, fmt in RECORDINGS.items():
         (DATA / name).unlink(missing_ok=True)
-        write_plane_scan(DATA / name, spec, fmt)  # type: ignore[arg-type]
+        if name in SIM_RECORDINGS:
+            shutil.rmtree(truth_dir(DATA / name), ignore_errors=True)
+            simulate_capture(DATA / name, SimScanSpec(width=64, height=36, seed=7), fmt, max_frames=6)  # type: ignore[arg-type]
+        else:
+            write_plane_scan(DATA / name, spec, fmt)  # type: ignore[arg-type]
         print(f"wrote {(DATA / name).relative_to(TESTS.parent)}")
 
 

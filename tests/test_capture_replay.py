@@ -99,4 +99,9 @@ def test_dropped_frames_are_counted_never_lost_silently(tmp_path: Path, queue: i
     assert stats["frames_received"] == 30
     assert stats["frames_written"] + stats["frames_dropped"] == 30
     with open_recording(tmp_path / "copy") as rec:
-        assert rec.count([DEPTH_TOPIC])[DEPTH_TOPIC] == stats["frames_written"]
+        written = rec.count([DEPTH_TOPIC])[DEPTH_TOPIC] if DEPTH_TOPIC in rec.topics else 0
+        assert written == stats["frames_written"]
+        assert (
+            json.loads(next(iter(rec.messages([STATS_TOPIC]))).msg.data)["frames_dropped"]
+            == stats["frames_dropped"]
+        )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 from golden_tool import DATA, RECORDINGS, assert_matches, golden_path, ingest_dump
@@ -14,7 +15,16 @@ def test_ingest_matches_golden(name: str) -> None:
     assert_matches(ingest_dump(DATA / name), expected)
 
 
+def test_simulated_recording_matches_its_truth(tmp_path: Path) -> None:
+    from cellscan.pipeline.demo import compare_poses
+    from cellscan.pipeline.runner import run_stage
+    from cellscan.stages.ingest import IngestSettings
+
+    run_stage(tmp_path, "ingest", IngestSettings(), {"recording": DATA / "sim_part_a.mcap"})
+    assert compare_poses(tmp_path / "ingest", DATA / "sim_part_a.mcap") < 1e-9
+
+
 def test_formats_agree() -> None:
-    dumps = [json.loads(golden_path(n).read_text()) for n in sorted(RECORDINGS)]
+    dumps = [json.loads(golden_path(n).read_text()) for n in ("plane_scan.bag", "plane_scan.mcap")]
     for key in ("frames.parquet", "joints.parquet", "poses.parquet"):
         assert dumps[0][key]["rows"] == dumps[1][key]["rows"]
