@@ -1,10 +1,11 @@
 """Capture: run a camera driver and a robot driver together and record everything as it arrives.
 
-Two producer threads (camera frames, joint states) feed one bounded queue; a writer thread drains it
-into a :class:`~cellscan.recordings.writer.RecordingWriter`. Memory is bounded by the queue. In real
-time, a camera frame that finds the queue full is dropped and counted (the camera would not wait
-either); joint states are small and always wait. In simulated "fast" time nothing is dropped: the
-producers wait for the writer instead. The counts go into the recording (``/cellscan/capture``, a
+Two producer threads (camera frames, joint states) feed one queue that the writer drains into a
+:class:`~cellscan.recordings.writer.RecordingWriter`. Frames and joint states hold separate slots
+(``queue_size`` frames, ``JOINT_SLOTS`` joint states), so memory is bounded and a burst of joint
+states can never crowd out frames. In real time, a camera frame that finds no free frame slot is
+dropped and counted (the camera would not wait either); joint states are small and always wait.
+In simulated "fast" time nothing is dropped: the producers wait for the writer instead. The counts go into the recording (``/cellscan/capture``, a
 JSON ``std_msgs/String`` written last) and on screen.
 """
 
@@ -32,6 +33,7 @@ INFO_TOPIC = "/camera/camera/depth/camera_info"
 STATS_TOPIC = "/cellscan/capture"
 CAMERA_LINK = "camera_link"
 _DONE = object()
+JOINT_SLOTS = 4096
 
 
 @dataclass
@@ -45,7 +47,7 @@ class CaptureStats:
         device_gaps: Frames the device itself skipped (gaps in its frame counter).
         joint_samples: Joint states written.
         seconds: Wall-clock duration.
-        max_queue: Largest queue fill seen.
+        max_queue: Most frames ever waiting for the writer.
     """
 
     frames_received: int = 0
@@ -79,9 +81,12 @@ class _Shared:
     """State shared by the capture threads."""
 
     items: queue.Queue[Any]
+    frame_slots: threading.Semaphore
+    joint_slots: threading.Semaphore = field(default_factory=lambda: threading.Semaphore(JOINT_SLOTS))
     stats: CaptureStats = field(default_factory=CaptureStats)
     errors: list[BaseException] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)
+    frames_queued: int = 0
 
 
 def _camera_loop(
@@ -96,18 +101,19 @@ def _camera_loop(
             if last_sequence is not None and frame.sequence > last_sequence + 1:
                 shared.stats.device_gaps += frame.sequence - last_sequence - 1
         last_sequence = frame.sequence
-        if settings.drop_when_full:
-            try:
-                shared.items.put_nowait(frame)
-            except queue.Full:
-                with shared.lock:
-                    shared.stats.frames_dropped += 1
-        else:
+        if shared.frame_slots.acquire(blocking=not settings.drop_when_full):
+            with shared.lock:
+                shared.frames_queued += 1
+                shared.stats.max_queue = max(shared.stats.max_queue, shared.frames_queued)
             shared.items.put(frame)
+        else:
+            with shared.lock:
+                shared.stats.frames_dropped += 1
 
 
 def _robot_loop(robot: RobotDriver, shared: _Shared) -> None:
     for sample in robot.joint_states():
+        shared.joint_slots.acquire()
         shared.items.put(sample)
 
 
@@ -190,7 +196,7 @@ def capture(
     Returns:
         The counts, also written to the recording on ``/cellscan/capture``.
     """
-    shared = _Shared(items=queue.Queue(maxsize=settings.queue_size))
+    shared = _Shared(items=queue.Queue(), frame_slots=threading.Semaphore(settings.queue_size))
     stop = threading.Event()
     t0 = time.perf_counter()
     robot.execute(trajectory)
@@ -231,7 +237,6 @@ def _drain(
     """Write queue items until both producers are done; return the last stamp written."""
     done, last = 0, -1
     while done < 2:
-        shared.stats.max_queue = max(shared.stats.max_queue, shared.items.qsize())
         item = shared.items.get()
         if item is _DONE:
             done += 1
@@ -243,18 +248,25 @@ def _drain(
         out.write(item)
         last = max(last, item.stamp_ns)
         if isinstance(item, DepthFrame):
+            with shared.lock:
+                shared.frames_queued -= 1
+            shared.frame_slots.release()
             shared.stats.frames_written += 1
             if on_frame is not None:
                 on_frame(shared.stats)
         else:
+            shared.joint_slots.release()
             shared.stats.joint_samples += 1
     return max(last, 0)
 
 
 def _drain_rest(shared: _Shared, threads: list[threading.Thread]) -> None:
-    """Unblock and join producers after an error or the end (they may wait on a full queue)."""
+    """Unblock and join producers after an error or the end (they may wait for a free slot)."""
     while any(t.is_alive() for t in threads):
         with contextlib.suppress(queue.Empty):
-            shared.items.get(timeout=0.05)
+            item = shared.items.get(timeout=0.05)
+            slots = shared.frame_slots if isinstance(item, DepthFrame) else shared.joint_slots
+            if item is not _DONE:
+                slots.release()
     for thread in threads:
         thread.join()

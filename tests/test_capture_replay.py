@@ -98,9 +98,9 @@ def test_dropped_frames_are_counted_never_lost_silently(tmp_path: Path, queue: i
     stats = replay_capture(truth.path, tmp_path / "copy", queue=queue, drop=True)
     assert stats["frames_received"] == 30
     assert stats["frames_written"] + stats["frames_dropped"] == 30
+    assert stats["frames_written"] >= 1 and stats["max_queue"] <= queue
     with open_recording(tmp_path / "copy") as rec:
-        written = rec.count([DEPTH_TOPIC])[DEPTH_TOPIC] if DEPTH_TOPIC in rec.topics else 0
-        assert written == stats["frames_written"]
+        assert rec.count([DEPTH_TOPIC])[DEPTH_TOPIC] == stats["frames_written"]
         assert (
             json.loads(next(iter(rec.messages([STATS_TOPIC]))).msg.data)["frames_dropped"]
             == stats["frames_dropped"]
