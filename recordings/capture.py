@@ -5,8 +5,8 @@ Two producer threads (camera frames, joint states) feed one queue that the write
 (``queue_size`` frames, ``JOINT_SLOTS`` joint states), so memory is bounded and a burst of joint
 states can never crowd out frames. In real time, a camera frame that finds no free frame slot is
 dropped and counted (the camera would not wait either); joint states are small and always wait.
-In simulated "fast" time nothing is dropped: the producers wait for the writer instead. The counts go into the recording (``/cellscan/capture``, a
-JSON ``std_msgs/String`` written last) and on screen.
+In simulated "fast" time nothing is dropped: the producers wait for the writer instead. The counts
+go into the recording (``/cellscan/capture``, a JSON ``std_msgs/String`` written last) and on screen.
 """
 
 from __future__ import annotations
