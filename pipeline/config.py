@@ -36,6 +36,7 @@ from scipy.spatial.transform import Rotation
 
 from cellscan.pipeline.errors import ConfigError
 from cellscan.recordings.topics import TopicOverrides
+from cellscan.stages.ingest import IngestSettings
 
 KNOWN: dict[str, set[str]] = {
     "topics": {"depth", "camera_info", "joint_states"},
@@ -48,16 +49,16 @@ KNOWN: dict[str, set[str]] = {
 
 @dataclass(frozen=True)
 class CellConfig:
-    """The cell configuration; every field has a default so no file is needed."""
+    """The cell configuration; every field has a default so no file is needed.
+
+    Attributes:
+        source: The file it came from, or ``defaults``.
+        ingest: Topics, camera, robot and hand-eye settings, as ingest takes them.
+        part: The ``[part]`` table, for later stages.
+    """
 
     source: str = "defaults"
-    topics: TopicOverrides = field(default_factory=TopicOverrides)
-    depth_scale: float | None = None
-    time_offset_s: float = 0.0
-    urdf: Path | None = None
-    base_frame: str = "base_link"
-    flange_frame: str = "tool0"
-    flange_T_camera: tuple[float, ...] | None = None
+    ingest: IngestSettings = field(default_factory=IngestSettings)
     part: dict[str, Any] = field(default_factory=dict)
 
 
@@ -162,8 +163,7 @@ def load_config(path: Path | None) -> CellConfig:
     topics, camera, robot = data.get("topics", {}), data.get("camera", {}), data.get("robot", {})
     urdf = _text(robot, "urdf", f"{path}: robot")
     scale = camera.get("depth_scale")
-    return CellConfig(
-        source=str(path),
+    ingest = IngestSettings(
         topics=TopicOverrides(**{k: _text(topics, k, f"{path}: topics") for k in topics}),
         depth_scale=None if scale is None else _number(scale, f"{path}: camera.depth_scale"),
         time_offset_s=_number(camera.get("time_offset_s", 0.0), f"{path}: camera.time_offset_s"),
@@ -173,5 +173,5 @@ def load_config(path: Path | None) -> CellConfig:
         flange_T_camera=transform_from_table(data["hand_eye"], f"{path}: hand_eye")
         if "hand_eye" in data
         else None,
-        part=dict(data.get("part", {})),
     )
+    return CellConfig(source=str(path), ingest=ingest, part=dict(data.get("part", {})))

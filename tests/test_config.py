@@ -34,7 +34,7 @@ base_T_part = { xyz = [1.2, 0.0, 0.1], rpy = [0.0, 0.0, 0.0] }
 def test_full_config(tmp_path: Path) -> None:
     path = tmp_path / "cell.toml"
     path.write_text(FULL)
-    config = load_config(path)
+    config = load_config(path).ingest
     assert config.topics.depth == "/cam/depth" and config.topics.camera_info is None
     assert config.topics.joint_states == "/robot/joints"
     assert config.depth_scale == 0.0001 and config.time_offset_s == -0.012
@@ -50,7 +50,8 @@ def test_full_config(tmp_path: Path) -> None:
 
 def test_defaults_without_a_file() -> None:
     config = load_config(None)
-    assert config.flange_T_camera is None and config.depth_scale is None and config.source == "defaults"
+    assert config.ingest.flange_T_camera is None and config.ingest.depth_scale is None
+    assert config.source == "defaults"
 
 
 @pytest.mark.parametrize(

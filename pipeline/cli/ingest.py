@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
+from typing import Any
 
 import click
 
@@ -22,26 +24,24 @@ from cellscan.recordings.topics import TopicOverrides
 from cellscan.stages.ingest import IngestSettings
 
 
-def settings_from(config: CellConfig, **cli: object) -> IngestSettings:
+def settings_from(config: CellConfig, **cli: Any) -> IngestSettings:
     """Merge the cell configuration with command-line values (the command line wins)."""
+    base = config.ingest
     topics = TopicOverrides(
-        depth=cli.get("depth_topic") or config.topics.depth,  # type: ignore[arg-type]
-        camera_info=cli.get("camera_info_topic") or config.topics.camera_info,  # type: ignore[arg-type]
-        joint_states=cli.get("joint_topic") or config.topics.joint_states,  # type: ignore[arg-type]
+        depth=cli.get("depth_topic") or base.topics.depth,
+        camera_info=cli.get("camera_info_topic") or base.topics.camera_info,
+        joint_states=cli.get("joint_topic") or base.topics.joint_states,
     )
-    hand_eye = cli.get("flange_T_camera")
-    scale, offset = cli.get("depth_scale"), cli.get("time_offset")
-    return IngestSettings(
-        topics=topics,
-        depth_scale=float(scale) if isinstance(scale, float) else config.depth_scale,
-        time_offset_s=float(offset) if isinstance(offset, float) else config.time_offset_s,
-        urdf=cli.get("urdf") or config.urdf,  # type: ignore[arg-type]
-        base_frame=str(cli.get("base_frame") or config.base_frame),
-        flange_frame=str(cli.get("flange_frame") or config.flange_frame),
-        flange_T_camera=parse_transform(hand_eye, "--flange-T-camera")
-        if isinstance(hand_eye, str)
-        else config.flange_T_camera,
-    )
+    given = {
+        "depth_scale": cli.get("depth_scale"),
+        "time_offset_s": cli.get("time_offset"),
+        "urdf": cli.get("urdf"),
+        "base_frame": cli.get("base_frame"),
+        "flange_frame": cli.get("flange_frame"),
+    }
+    if cli.get("flange_T_camera"):
+        given["flange_T_camera"] = parse_transform(cli["flange_T_camera"], "--flange-T-camera")
+    return dataclasses.replace(base, topics=topics, **{k: v for k, v in given.items() if v is not None})
 
 
 def report(run: StageRun, ws: Path) -> None:
@@ -81,7 +81,7 @@ def report(run: StageRun, ws: Path) -> None:
 )
 @force_option
 @library_errors
-def ingest(recording: Path, ws: Path, config: Path | None, force: bool, **cli: object) -> None:
+def ingest(recording: Path, ws: Path, config: Path | None, force: bool, **cli: Any) -> None:
     """Read RECORDING into WS/ingest/: frames, camera, joints and poses.
 
     RECORDING is a ROS 1 bag, a ROS 2 bag folder (MCAP or sqlite3), an MCAP file or a realsense-viewer
