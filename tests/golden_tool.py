@@ -55,7 +55,7 @@ def dump_stage(stage_dir: Path, outputs: tuple[str, ...]) -> dict[str, Any]:
     out: dict[str, Any] = {
         name: dump_parquet(stage_dir / name) for name in outputs if name.endswith(".parquet")
     }
-    counts = {k: v for k, v in manifest["counts"].items() if k not in ("robot_model",)}
+    counts = manifest["counts"]
     out["manifest"] = {
         "parameters": manifest["parameters"],
         "counts": counts,

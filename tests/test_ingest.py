@@ -118,7 +118,7 @@ def test_robot_description_is_used_before_the_builtin(tmp_path: Path) -> None:
     truth = write_scan(tmp_path / "s.mcap", "mcap-ros2", joint_names=names, with_robot_description=True)
     tables, summary = run(truth.path, tmp_path)
     robot = RobotModel.from_urdf_string(minimal_urdf(names))
-    assert summary.counts["robot_model"].endswith(": /robot_description")
+    assert summary.counts["robot_model"] == "/robot_description of the recording"
     flange = np.array([p["base_T_flange"] for p in tables["poses"]]).reshape(-1, 4, 4)
     np.testing.assert_allclose(flange, expected_poses(truth, robot), atol=1e-12)
 

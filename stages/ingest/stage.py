@@ -124,7 +124,9 @@ def ingest(
         hand_eye, hand_eye_source = _hand_eye(settings, meta, camera, summary)
         _write_camera(out_dir / "camera.parquet", camera, topics, scale, scale_source)
         stamps, positions = _joint_table(rec, topics, meta, robot, summary)
-        _write_joints(out_dir / "joints.parquet", robot, stamps, positions)
+        _write_joints(
+            out_dir / "joints.parquet", robot, stamps, positions, _model_label(settings, meta, robot)
+        )
         poses, outside = _write_poses(
             out_dir / "poses.parquet", frames.stamps, settings, robot, stamps, positions, hand_eye
         )
@@ -147,7 +149,7 @@ def ingest(
             "joint_samples_skipped": meta.joints.skipped,
             "poses": poses,
             "frames_outside_joint_data": outside,
-            "robot_model": robot.source,
+            "robot_model": _model_label(settings, meta, robot),
             "hand_eye_source": hand_eye_source,
         }
     for reason, n in frames.skipped.items():
@@ -307,11 +309,20 @@ def _write_camera(
     _write_table(path, pa.Table.from_pylist([row]))
 
 
-def _write_joints(path: Path, robot: RobotModel, stamps: np.ndarray, positions: np.ndarray) -> None:
+def _model_label(settings: IngestSettings, meta: _Metadata, robot: RobotModel) -> str:
+    """Where the robot model came from, without the recording's path (artefacts must not depend on it)."""
+    if settings.urdf is None and meta.robot_description:
+        return "/robot_description of the recording"
+    return robot.source
+
+
+def _write_joints(
+    path: Path, robot: RobotModel, stamps: np.ndarray, positions: np.ndarray, label: str
+) -> None:
     columns = {"stamp_ns": pa.array(stamps, pa.int64())}
     for j, name in enumerate(robot.joint_names):
         columns[name] = pa.array(positions[:, j], pa.float64())
-    _write_table(path, pa.table(columns), {"robot_model": robot.source})
+    _write_table(path, pa.table(columns), {"robot_model": label})
 
 
 def _write_poses(
