@@ -10,7 +10,7 @@ CONFIG_ARG := $(if $(CONFIG),--config $(CONFIG),)
 DEMO_WS ?= demo-ws
 MYPY_SHIM := .mypy_shim
 
-.PHONY: setup test test-fast lint format ingest inspect capture scans scenes demo bench golden clean
+.PHONY: setup test test-fast lint format ingest inspect capture merge scans scenes demo bench golden clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -53,6 +53,10 @@ inspect: setup
 	@test -n "$(REC)" || (echo "usage: make inspect REC=<recording>" >&2; exit 2)
 	$(BIN)/cellscan inspect $(REC) $(ARGS)
 
+## merge: make merge WS=ws [ARGS="--method tsdf --force"]
+merge: setup
+	$(BIN)/cellscan merge -o $(WS) $(ARGS)
+
 ## capture: make capture OUT=scan [SCENE=part_a] [ARGS="--resolution 1280x720 --format ros1"]
 OUT ?=
 SCENE ?= part_a
@@ -81,6 +85,7 @@ demo: setup
 bench: setup
 	$(BIN)/python -m tests.bench.ingest_bench --out tests/bench/results/ingest.json
 	$(BIN)/python -m tests.bench.capture_bench --out tests/bench/results/capture.json
+	$(BIN)/python -m tests.bench.merge_bench --out tests/bench/results/merge.json
 
 ## golden: regenerate tests/golden/ from tests/data/ (review the diff before committing)
 golden: setup

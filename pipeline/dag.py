@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-from cellscan.stages import ingest
+from cellscan.stages import ingest, merge
 
 
 class StageResult(Protocol):
@@ -52,6 +52,7 @@ class Stage:
         upstream: Stages whose artefacts it reads.
         outputs: Files it writes into ``WS/<name>/`` besides the manifest.
         call: Adapter from a :class:`StageCall` to the stage function.
+        folder: Its folder in the workspace (default: its name).
     """
 
     name: str
@@ -60,10 +61,24 @@ class Stage:
     upstream: tuple[str, ...]
     outputs: tuple[str, ...]
     call: Callable[[StageCall], StageResult]
+    folder: str = ""
+
+    @property
+    def directory(self) -> str:
+        """The stage's folder name in the workspace."""
+        return self.folder or self.name
 
 
 def _ingest(c: StageCall) -> StageResult:
     return ingest.ingest(c.sources["recording"], c.settings, c.out_dir, c.progress)
+
+
+def _merge(c: StageCall) -> StageResult:
+    return merge.merge(c.ws / "ingest", c.settings, c.out_dir, c.progress)
+
+
+def _merge_follow(c: StageCall) -> StageResult:
+    return merge.merge_follow(c.sources["recording"], c.settings, c.out_dir)
 
 
 STAGES: dict[str, Stage] = {
@@ -74,5 +89,22 @@ STAGES: dict[str, Stage] = {
         upstream=(),
         outputs=ingest.OUTPUTS,
         call=_ingest,
+    ),
+    "merge": Stage(
+        name="merge",
+        summary="merge the posed frames into one cloud with per-point uncertainty",
+        sources=(),
+        upstream=("ingest",),
+        outputs=merge.OUTPUTS,
+        call=_merge,
+    ),
+    "merge-follow": Stage(
+        name="merge-follow",
+        summary="merge a recording while the replay driver plays it (streaming)",
+        sources=("recording",),
+        upstream=(),
+        outputs=merge.OUTPUTS,
+        call=_merge_follow,
+        folder="merge",
     ),
 }

@@ -1,9 +1,9 @@
 """The built-in demo: simulate a scan of part A, run every stage that exists, check against the truth.
 
 The simulated cell writes a recording and its ground truth; ingest turns the recording into
-artefacts; the check compares ingest's camera poses with the true ones and measures how far the
-back-projected points of every frame lie from the true part and table surfaces (before any merging,
-so the spread is the sensor's noise).
+artefacts and merge into one cloud. The checks compare ingest's camera poses with the true ones, and
+measure how far the back-projected points of single frames (the sensor's noise) and the merged points
+lie from the true part and table surfaces.
 """
 
 from __future__ import annotations
@@ -20,6 +20,8 @@ from cellscan.recordings.camera import CameraIntrinsics
 from cellscan.recordings.sim.scan import SimScanSpec, simulate_capture
 from cellscan.recordings.sim.truth import read_truth_poses, truth_dir
 from cellscan.stages.ingest import IngestSettings, read_depth
+from cellscan.stages.merge import MergeSettings
+from cellscan.stages.merge.ply import read_ply
 
 POINTS_PER_FRAME = 4000  # the check samples points: distances to a mesh are costly, statistics need few
 
@@ -31,11 +33,13 @@ class DemoResult:
     recording: Path
     frames: int
     ingest: StageRun
+    merge: StageRun
     pose_error_m: float
     mean_m: float
     rms_m: float
     p95_m: float
     points: int
+    merged: dict[str, float]
 
 
 def run_demo(ws: Path, spec: SimScanSpec, max_frames: int | None) -> DemoResult:
@@ -44,18 +48,44 @@ def run_demo(ws: Path, spec: SimScanSpec, max_frames: int | None) -> DemoResult:
     recording.parent.mkdir(parents=True, exist_ok=True)
     stats, _ = simulate_capture(recording, spec, max_frames=max_frames)
     run = run_stage(ws, "ingest", IngestSettings(), {"recording": recording})
+    merged = run_stage(ws, "merge", MergeSettings(), {})
     pose_error = compare_poses(ws / "ingest", recording)
-    distances = surface_distances(ws / "ingest", truth_dir(recording) / "scene.ply", spec.seed)
+    scene = truth_dir(recording) / "scene.ply"
+    distances = surface_distances(ws / "ingest", scene, spec.seed)
     return DemoResult(
         recording=recording,
         frames=stats.frames_written,
         ingest=run,
+        merge=merged,
         pose_error_m=pose_error,
         mean_m=float(distances.mean()),
         rms_m=float(np.sqrt(np.mean(distances**2))),
         p95_m=float(np.percentile(distances, 95)),
         points=len(distances),
+        merged=cloud_accuracy(ws / "merge" / "cloud.ply", scene),
     )
+
+
+def mesh_distances(points: np.ndarray, scene: Path) -> np.ndarray:
+    """Unsigned distance (m) of points to a mesh (float32 queries: ~0.1 um at 1 m)."""
+    mesh = o3d.t.geometry.TriangleMesh.from_legacy(o3d.io.read_triangle_mesh(scene))
+    raycast = o3d.t.geometry.RaycastingScene()
+    raycast.add_triangles(mesh)
+    query = o3d.core.Tensor.from_numpy(np.ascontiguousarray(points, dtype=np.float32))
+    return np.asarray(raycast.compute_distance(query).numpy(), dtype=np.float64)
+
+
+def cloud_accuracy(cloud: Path, scene: Path) -> dict[str, float]:
+    """Mean, RMS, p95 and max distance (m) of a merged cloud's points to the true surface."""
+    ply = read_ply(cloud)
+    d = mesh_distances(np.column_stack([ply["x"], ply["y"], ply["z"]]), scene)
+    return {
+        "points": float(len(d)),
+        "mean": float(d.mean()),
+        "rms": float(np.sqrt(np.mean(d**2))),
+        "p95": float(np.percentile(d, 95)),
+        "max": float(d.max()),
+    }
 
 
 def compare_poses(ingest_dir: Path, recording: Path) -> float:
@@ -89,8 +119,4 @@ def surface_distances(ingest_dir: Path, scene: Path, seed: int) -> np.ndarray:
             pick = rng.choice(len(points), size=min(POINTS_PER_FRAME, len(points)), replace=False)
             base_T_camera = by_index[row["index"]]
             sampled.append(points[pick] @ base_T_camera[:3, :3].T + base_T_camera[:3, 3])
-    mesh = o3d.t.geometry.TriangleMesh.from_legacy(o3d.io.read_triangle_mesh(scene))
-    raycast = o3d.t.geometry.RaycastingScene()
-    raycast.add_triangles(mesh)
-    query = o3d.core.Tensor.from_numpy(np.concatenate(sampled).astype(np.float32))
-    return np.asarray(raycast.compute_distance(query).numpy(), dtype=np.float64)
+    return mesh_distances(np.concatenate(sampled), scene)

@@ -99,17 +99,19 @@ def run_stage(
         "parameters": settings.to_params(),
         "inputs": _inputs(ws, stage.upstream, sources),
     }
-    existing = read_manifest(ws / name)
+    folder = stage.directory
+    existing = read_manifest(ws / folder)
     if (
         not force
         and existing
+        and existing.get("stage") == name
         and _fingerprint(existing) == _fingerprint(planned)
-        and _intact(ws / name, existing)
+        and _intact(ws / folder, existing)
     ):
         log.debug("%s: up to date, skipped", name)
         return StageRun(name, True, existing)
     started, t0 = datetime.now(UTC), time.perf_counter()
-    with stage_folder(ws, name) as out:
+    with stage_folder(ws, folder) as out:
         result = stage.call(StageCall(ws, out, settings, sources, progress))
         manifest = {
             **planned,

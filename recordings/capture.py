@@ -16,9 +16,9 @@ import json
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -131,23 +131,48 @@ def _guard(target: Callable[..., None], shared: _Shared, *args: Any) -> Callable
     return run
 
 
-class _Writer:
-    """Writes queue items as ROS messages."""
+class CaptureSink(Protocol):
+    """Where captured items go: a recording, a live merge, or both."""
 
-    def __init__(self, writer: RecordingWriter, camera: CameraDriver, robot: RobotDriver) -> None:
+    def begin(self, stamp_ns: int) -> None:
+        """Called before the first item, with its stamp."""
+
+    def put(self, item: DepthFrame | JointSample) -> None:
+        """Take one frame or joint state."""
+
+    def end(self, stats: CaptureStats, last_stamp_ns: int) -> None:
+        """Called once after the last item."""
+
+
+class RecordingSink:
+    """Writes captured items as ROS messages, the static topics first and the counts last."""
+
+    def __init__(
+        self,
+        writer: RecordingWriter,
+        camera: CameraDriver,
+        robot: RobotDriver,
+        robot_model: RobotModel,
+        settings: CaptureSettings,
+    ) -> None:
         self.writer, self.camera, self.joint_names = writer, camera, robot.joint_names
-        intr = camera.intrinsics
-        self.k = np.array([[intr.fx, 0.0, intr.cx], [0.0, intr.fy, intr.cy], [0.0, 0.0, 1.0]])
+        self.robot_model, self.settings = robot_model, settings
 
-    def write(self, item: DepthFrame | JointSample) -> None:
+    def begin(self, stamp_ns: int) -> None:
+        """Write /robot_description and the hand-eye in /tf_static."""
+        write_static(self.writer, self.robot_model, self.camera, self.settings, stamp_ns)
+
+    def put(self, item: DepthFrame | JointSample) -> None:
+        """Write a depth frame with its camera_info, or a joint state."""
         if isinstance(item, DepthFrame):
             intr = self.camera.intrinsics
+            k = np.array([[intr.fx, 0.0, intr.cx], [0.0, intr.fy, intr.cy], [0.0, 0.0, 1.0]])
             self.writer.write_camera_info(
                 INFO_TOPIC,
                 item.stamp_ns,
                 width=intr.width,
                 height=intr.height,
-                K=self.k,
+                K=k,
                 D=intr.distortion,
                 distortion_model=intr.distortion_model,
                 frame_id=intr.frame_id,
@@ -158,6 +183,10 @@ class _Writer:
                 "/joint_states", item.stamp_ns, self.joint_names, item.positions.tolist()
             )
 
+    def end(self, stats: CaptureStats, last_stamp_ns: int) -> None:
+        """Write the counts on /cellscan/capture."""
+        self.writer.write_string(STATS_TOPIC, last_stamp_ns, json.dumps(asdict(stats), sort_keys=True))
+
 
 def write_static(
     writer: RecordingWriter,
@@ -166,7 +195,7 @@ def write_static(
     settings: CaptureSettings,
     stamp_ns: int,
 ) -> None:
-    """Write /robot_description, the hand-eye in /tf_static and the depth units option."""
+    """Write /robot_description and the hand-eye in /tf_static."""
     writer.write_string("/robot_description", stamp_ns, robot_model.urdf_text)
     if settings.flange_T_camera is not None:
         chain = [(settings.flange_frame, camera.intrinsics.frame_id, settings.flange_T_camera)]
@@ -181,6 +210,7 @@ def capture(
     robot_model: RobotModel,
     settings: CaptureSettings = CaptureSettings(),
     on_frame: Callable[[CaptureStats], None] | None = None,
+    extra_sinks: Sequence[CaptureSink] = (),
 ) -> CaptureStats:
     """Execute ``trajectory`` while recording the camera and the joint states.
 
@@ -192,10 +222,33 @@ def capture(
         robot_model: Written as /robot_description.
         settings: Queue and hand-eye settings.
         on_frame: Called from the writer loop after each written frame (progress).
+        extra_sinks: Also given every item (e.g. a live merge).
 
     Returns:
         The counts, also written to the recording on ``/cellscan/capture``.
+
+    Raises:
+        RecordingContentError: No depth frame was written.
     """
+    sink = RecordingSink(writer, camera, robot, robot_model, settings)
+    stats = run_capture(camera, robot, trajectory, [sink, *extra_sinks], settings, on_frame)
+    if stats.frames_written == 0:
+        raise RecordingContentError(
+            f"{writer.path}: capture wrote no depth frame ({stats.frames_received} received, "
+            f"{stats.frames_dropped} dropped); the recording holds no scan"
+        )
+    return stats
+
+
+def run_capture(
+    camera: CameraDriver,
+    robot: RobotDriver,
+    trajectory: JointTrajectory,
+    sinks: Sequence[CaptureSink],
+    settings: CaptureSettings = CaptureSettings(),
+    on_frame: Callable[[CaptureStats], None] | None = None,
+) -> CaptureStats:
+    """Execute ``trajectory`` while the camera and robot drivers stream into ``sinks``."""
     shared = _Shared(items=queue.Queue(), frame_slots=threading.Semaphore(settings.queue_size))
     stop = threading.Event()
     t0 = time.perf_counter()
@@ -206,11 +259,8 @@ def capture(
     ]
     for thread in threads:
         thread.start()
-    out = _Writer(writer, camera, robot)
     try:
-        last_stamp = _drain(
-            shared, out, lambda stamp: write_static(writer, robot_model, camera, settings, stamp), on_frame
-        )
+        last_stamp = _drain(shared, sinks, on_frame)
     finally:
         stop.set()
         camera.stop()
@@ -219,22 +269,15 @@ def capture(
     if shared.errors:
         raise shared.errors[0]
     shared.stats.seconds = round(time.perf_counter() - t0, 3)
-    writer.write_string(STATS_TOPIC, last_stamp, json.dumps(asdict(shared.stats), sort_keys=True))
-    if shared.stats.frames_written == 0:
-        raise RecordingContentError(
-            f"{writer.path}: capture wrote no depth frame ({shared.stats.frames_received} received, "
-            f"{shared.stats.frames_dropped} dropped); the recording holds no scan"
-        )
+    for sink in sinks:
+        sink.end(shared.stats, last_stamp)
     return shared.stats
 
 
 def _drain(
-    shared: _Shared,
-    out: _Writer,
-    write_first: Callable[[int], None],
-    on_frame: Callable[[CaptureStats], None] | None,
+    shared: _Shared, sinks: Sequence[CaptureSink], on_frame: Callable[[CaptureStats], None] | None
 ) -> int:
-    """Write queue items until both producers are done; return the last stamp written."""
+    """Hand queue items to the sinks until both producers are done; return the last stamp."""
     done, last = 0, -1
     while done < 2:
         item = shared.items.get()
@@ -244,8 +287,10 @@ def _drain(
                 break
             continue
         if last < 0:
-            write_first(item.stamp_ns)
-        out.write(item)
+            for sink in sinks:
+                sink.begin(item.stamp_ns)
+        for sink in sinks:
+            sink.put(item)
         last = max(last, item.stamp_ns)
         if isinstance(item, DepthFrame):
             with shared.lock:

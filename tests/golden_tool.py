@@ -78,9 +78,8 @@ def ingest_dump(recording: Path) -> dict[str, Any]:
 def assert_matches(actual: Any, expected: Any, where: str = "$") -> None:
     """Compare dumps: exact for everything but floats, which may differ in the last bits (rel 1e-12)."""
     if isinstance(expected, float) and isinstance(actual, float):
-        assert math.isclose(actual, expected, rel_tol=1e-12, abs_tol=1e-15), (
-            f"{where}: {actual} != {expected}"
-        )
+        same = math.isclose(actual, expected, rel_tol=1e-12, abs_tol=1e-15)
+        assert same or (math.isnan(actual) and math.isnan(expected)), f"{where}: {actual} != {expected}"
     elif isinstance(expected, dict) and isinstance(actual, dict):
         assert sorted(actual) == sorted(expected), f"{where}: keys {sorted(actual)} != {sorted(expected)}"
         for key in expected:
@@ -93,9 +92,30 @@ def assert_matches(actual: Any, expected: Any, where: str = "$") -> None:
         assert actual == expected, f"{where}: {actual!r} != {expected!r}"
 
 
-def golden_path(recording: str) -> Path:
-    """Where the ingest golden of a tests/data recording lives."""
-    return GOLDEN / "ingest" / f"{recording.replace('.', '_')}.json"
+def golden_path(recording: str, stage: str = "ingest") -> Path:
+    """Where the golden of a stage run on a tests/data recording lives."""
+    return GOLDEN / stage / f"{recording.replace('.', '_')}.json"
+
+
+def merge_dump(recording: Path) -> dict[str, Any]:
+    """Ingest and merge a recording in a temporary workspace and dump the merge artefacts."""
+    from cellscan.pipeline.runner import run_stage
+    from cellscan.stages.merge import MergeSettings
+
+    with tempfile.TemporaryDirectory() as ws:
+        run_stage(Path(ws), "ingest", IngestSettings(), {"recording": recording})
+        run_stage(Path(ws), "merge", MergeSettings(), {})
+        dump = dump_stage(Path(ws) / "merge", ("voxels.parquet",))
+        rows = dump["voxels.parquet"].pop("rows")
+        # Every 50th voxel and the column sums pin the merge without a megabyte-sized file.
+        dump["voxels.parquet"]["count"] = len(rows)
+        dump["voxels.parquet"]["sample"] = rows[::50]
+        dump["voxels.parquet"]["sums"] = {
+            col: math.fsum(r[col] for r in rows if not math.isnan(r[col])) for col in rows[0] if col != "key"
+        }
+        for key in ("seconds_merge", "frames_per_second"):
+            dump["manifest"]["counts"].pop(key)  # timings differ run to run
+        return dump
 
 
 def regenerate() -> None:
@@ -104,6 +124,11 @@ def regenerate() -> None:
         path = golden_path(name)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(ingest_dump(DATA / name), indent=1, sort_keys=True) + "\n")
+        print(f"wrote {path.relative_to(TESTS.parent)}")
+    for name in SIM_RECORDINGS:
+        path = golden_path(name, "merge")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(merge_dump(DATA / name), indent=1, sort_keys=True) + "\n")
         print(f"wrote {path.relative_to(TESTS.parent)}")
 
 
@@ -118,7 +143,7 @@ def testdata() -> None:
         (DATA / name).unlink(missing_ok=True)
         if name in SIM_RECORDINGS:
             shutil.rmtree(truth_dir(DATA / name), ignore_errors=True)
-            simulate_capture(DATA / name, SimScanSpec(width=64, height=36, seed=7), fmt, max_frames=6)  # type: ignore[arg-type]
+            simulate_capture(DATA / name, SimScanSpec(width=212, height=120, seed=7), fmt, max_frames=6)  # type: ignore[arg-type]
         else:
             write_plane_scan(DATA / name, spec, fmt)  # type: ignore[arg-type]
         print(f"wrote {(DATA / name).relative_to(TESTS.parent)}")

@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
-from golden_tool import DATA, RECORDINGS, assert_matches, golden_path, ingest_dump
+from golden_tool import DATA, RECORDINGS, SIM_RECORDINGS, assert_matches, golden_path, ingest_dump, merge_dump
 
 
 @pytest.mark.parametrize("name", sorted(RECORDINGS))
@@ -28,3 +28,9 @@ def test_formats_agree() -> None:
     dumps = [json.loads(golden_path(n).read_text()) for n in ("plane_scan.bag", "plane_scan.mcap")]
     for key in ("frames.parquet", "joints.parquet", "poses.parquet"):
         assert dumps[0][key]["rows"] == dumps[1][key]["rows"]
+
+
+@pytest.mark.parametrize("name", sorted(SIM_RECORDINGS))
+def test_merge_matches_golden(name: str) -> None:
+    expected = json.loads(golden_path(name, "merge").read_text())
+    assert_matches(merge_dump(DATA / name), expected)

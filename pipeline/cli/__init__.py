@@ -10,6 +10,7 @@ from cellscan.pipeline.cli.capture import capture_command
 from cellscan.pipeline.cli.demo import demo
 from cellscan.pipeline.cli.ingest import ingest
 from cellscan.pipeline.cli.inspect import inspect
+from cellscan.pipeline.cli.merge import merge_command
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -27,6 +28,7 @@ def cli(verbose: int, quiet: bool) -> None:
     Start with:
       cellscan inspect RECORDING        what is in a recording, and what ingest would use
       cellscan ingest RECORDING -o WS   frames, camera, joints and poses into WS/ingest/
+      cellscan merge -o WS              merge the frames into WS/merge/cloud.ply with uncertainty
       cellscan capture -o REC           record a scan (simulated cell, replay, or RealSense + ABB)
       cellscan demo -o WS               simulate a scan and run every stage on it
     """
@@ -39,6 +41,7 @@ cli.add_command(inspect)
 cli.add_command(ingest)
 cli.add_command(demo)
 cli.add_command(capture_command)
+cli.add_command(merge_command)
 
 
 def main() -> None:

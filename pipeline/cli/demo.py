@@ -50,3 +50,10 @@ def demo(ws: Path, scene: str, frames: int, resolution: str, noise: Preset, seed
         f"mean {result.mean_m * 1e3:.3f} mm, rms {result.rms_m * 1e3:.3f} mm, "
         f"p95 {result.p95_m * 1e3:.3f} mm (single frames, not merged)"
     )
+    m, mc = result.merged, result.merge.manifest["counts"]
+    echo(
+        f"merge:     {int(m['points'])} points ({mc['method']}, {mc['frames_per_second']} frames/s) "
+        "lie off the "
+        f"true surface by mean {m['mean'] * 1e3:.3f} mm, rms {m['rms'] * 1e3:.3f} mm, p95 "
+        f"{m['p95'] * 1e3:.3f} mm, max {m['max'] * 1e3:.3f} mm -> {ws / 'merge' / 'cloud.ply'}"
+    )

@@ -22,17 +22,17 @@ from pathlib import Path
 BENCH_DIR = Path(__file__).resolve().parents[2] / "bench" / "work"
 
 CHILD_INGEST = """
-import sys, time, resource
+import sys, time
 from pathlib import Path
 from cellscan.stages.ingest import IngestSettings, ingest
 t0 = time.perf_counter()
 summary = ingest(Path(sys.argv[1]), IngestSettings(), Path(sys.argv[2]))
 dt = time.perf_counter() - t0
-print(summary.counts["frames"], dt, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+print(summary.counts["frames"], dt, int(open('/proc/self/status').read().split('VmHWM:')[1].split()[0]))
 """
 
 CHILD_ROSBAGS = """
-import sys, time, resource
+import sys, time
 from pathlib import Path
 import numpy as np
 from rosbags.highlevel import AnyReader
@@ -45,7 +45,7 @@ with AnyReader([Path(sys.argv[1])]) as reader:
         np.frombuffer(msg.data, dtype="<u2").reshape(msg.height, msg.width)
         n += 1
 dt = time.perf_counter() - t0
-print(n, dt, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+print(n, dt, int(open('/proc/self/status').read().split('VmHWM:')[1].split()[0]))
 """
 
 

@@ -1,0 +1,138 @@
+"""``cellscan merge``: WS/ingest/ into WS/merge/cloud.ply and voxels.parquet."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import click
+
+from cellscan.pipeline.cli.options import (
+    echo,
+    force_option,
+    library_errors,
+    progress_bar,
+    warn,
+    workspace_option,
+)
+from cellscan.pipeline.config import parse_transform
+from cellscan.pipeline.errors import ConfigError
+from cellscan.pipeline.runner import run_stage
+from cellscan.stages.merge import METHODS, CylinderSettings, FollowSettings, MergeSettings
+
+
+def _bbox(text: str | None) -> tuple[tuple[float, float, float] | None, tuple[float, float, float] | None]:
+    if text is None:
+        return None, None
+    try:
+        v = [float(x) for x in text.replace(",", " ").split()]
+    except ValueError as exc:
+        raise ConfigError(f"--bbox: {text!r} is not a list of numbers") from exc
+    if len(v) != 6 or not all(a < b for a, b in zip(v[:3], v[3:], strict=True)):
+        raise ConfigError("--bbox: expected xmin,ymin,zmin,xmax,ymax,zmax (m) with each min below its max")
+    return (v[0], v[1], v[2]), (v[3], v[4], v[5])
+
+
+def settings_from(opts: dict[str, Any]) -> MergeSettings:
+    """Merge settings from the command-line options (unset ones keep the defaults)."""
+    lo, hi = _bbox(opts.pop("bbox", None))
+    method = opts.pop("method")
+    given = {k: v for k, v in opts.items() if v is not None}
+    return MergeSettings(method, dataclasses.replace(CylinderSettings(), bbox_min=lo, bbox_max=hi, **given))
+
+
+@click.command("merge")
+@workspace_option
+@click.option(
+    "--method",
+    type=click.Choice(METHODS),
+    default="cylinder",
+    show_default=True,
+    help="cylinder: the paper's merge; append (B1/B2), append_range (B3), tsdf: baselines.",
+)
+@click.option("--voxel", "voxel_m", type=float, help="Voxel edge in m [0.002].")
+@click.option("--min-range", "min_range_m", type=float, help="Nearest acceptable depth in m [0.30].")
+@click.option("--max-range", "max_range_m", type=float, help="Farthest acceptable depth in m [0.45].")
+@click.option("--radius", "radius_m", type=float, help="Cylinder radius r in m [0.001].")
+@click.option("--height", "height_m", type=float, help="Cylinder height h in m [0.020].")
+@click.option("--buffer", "buffer_s", type=float, help="Round (live buffer) length in s [5].")
+@click.option(
+    "--sigma",
+    "camera_sigma_m",
+    type=float,
+    help="Camera sigma for the uncertainty model in m [observed spread].",
+)
+@click.option(
+    "--omega", "omega_m", type=float, help="Calibration + robot error added to the uncertainty in m [0.0007]."
+)
+@click.option("--min-observations", type=int, help="Leave out voxels with fewer accepted points [1].")
+@click.option(
+    "--bbox", help="Bounding box xmin,ymin,zmin,xmax,ymax,zmax in m (base frame); points outside are dropped."
+)
+@click.option("--threads", type=int, help="Frames merged in parallel [2].")
+@click.option(
+    "--follow",
+    type=click.Path(exists=True, path_type=Path),
+    help="Merge this recording live while the replay driver plays it (no ingest needed).",
+)
+@click.option(
+    "--pace",
+    type=click.Choice(["recorded", "fast"]),
+    default="recorded",
+    show_default=True,
+    help="Replay pace with --follow.",
+)
+@click.option(
+    "--flange-T-camera",
+    "flange_T_camera",
+    help="Hand-eye with --follow: 'x,y,z,roll,pitch,yaw' or 'x,y,z,qx,qy,qz,qw' (default: /tf_static).",
+)
+@click.option(
+    "--time-offset",
+    type=float,
+    default=0.0,
+    show_default=True,
+    help="With --follow: seconds added to camera stamps.",
+)
+@force_option
+@library_errors
+def merge_command(
+    ws: Path,
+    force: bool,
+    follow: Path | None,
+    pace: str,
+    flange_T_camera: str | None,
+    time_offset: float,
+    **opts: Any,
+) -> None:
+    """Merge WS/ingest/ into WS/merge/cloud.ply (x y z, normal, n, sigma, uncertainty, bound95).
+
+    The default is the paper's merge: points outside the acceptable range are dropped, rounds of 5 s
+    of frames update a voxel hash map with the cylinder rule (r = 1 mm, h = 20 mm), and every point
+    carries its observations n, the spread of those observations and the predicted uncertainty
+    0.68 sigma / sqrt(n) + omega. Memory holds one round of frames and the voxel state.
+
+    \b
+    Examples:
+      cellscan merge -o ws
+      cellscan merge -o ws-tsdf --method tsdf --voxel 0.002
+    """
+    settings = settings_from(opts)
+    if follow is not None:
+        hand_eye = parse_transform(flange_T_camera, "--flange-T-camera") if flange_T_camera else None
+        live = FollowSettings(settings, pace, hand_eye, time_offset)  # type: ignore[arg-type]
+        run = run_stage(ws, "merge-follow", live, {"recording": follow}, force=force)
+    else:
+        with progress_bar("merge") as progress:
+            run = run_stage(ws, "merge", settings, {}, force=force, progress=progress)
+    if run.skipped:
+        echo(f"merge: up to date in {ws / 'merge'} (use --force to rerun)")
+        return
+    for warning in run.manifest["warnings"]:
+        warn(warning)
+    c = run.manifest["counts"]
+    echo(
+        f"merge ({c['method']}): {c['frames']} frames -> {c['points']} points, "
+        f"{c['frames_per_second']} frames/s -> {ws / 'merge' / 'cloud.ply'}"
+    )

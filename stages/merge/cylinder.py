@@ -1,0 +1,457 @@
+"""The paper's streaming merge (Malhan et al., section 8) with its uncertainty model (section 9).
+
+Frames arrive one by one (offline from ingest artefacts, or live from a driver). Points outside the
+acceptable range (30-45 cm by default) are dropped first. Rounds of ``buffer_s`` seconds of frames
+(5 s) make up the live buffer:
+
+- while a round fills, each frame's points update the existing voxels at once with the cylinder rule
+  (a point counts for voxel V_i if it lies in the cylinder of radius r and height h around V_i's
+  centroid along its normal, searched only in the voxels along that normal, the paper's N_i), and the
+  points of voxels never seen before are summed into a pending table;
+- at the end of the round, pending voxels with enough points are initialised: normal = the
+  eigenvector of the smallest eigenvalue of the covariance of the points within ``normal_radius_m``
+  (the paper says the greatest; for a surface the normal is the direction of least spread; the radius
+  must dwarf the depth noise), oriented towards the cameras; centroid = the mean of their points moved
+  onto the plane fitted to that neighbourhood; N_i = the voxels on the axis within +-h/2, kept
+  constant. Candidates on the axis of an existing voxel are claimed by it, and new voxels stacked on
+  the axis of a stronger one are suppressed (depth noise spreads a surface over several voxel layers),
+  so each surface patch is represented once. The round's frames are then run again through the rule
+  for the new voxels only, and discarded.
+
+Centroids follow eq. 11, the running mean of the points their cylinder accepted. Per voxel the merge
+keeps n (points accepted), the spread sigma of their offsets along the normal, and the predicted
+uncertainty dz_o = 0.68 sigma / sqrt(n) + omega (eq. 15) and a 95 % bound 1.96 sigma / sqrt(n) + omega,
+sigma being the camera's sigma when given, else the observed spread. Memory holds one round of depth
+frames and the voxel state, never the recording.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from cellscan.recordings.camera import CameraIntrinsics
+from cellscan.stages.merge import kernels as k
+from cellscan.stages.merge.source import PosedFrame
+
+STAT_COLUMNS = 13
+MIN_NEIGHBOURHOOD = 30
+
+
+@dataclass(frozen=True)
+class CylinderSettings:
+    """Parameters of the cylinder merge (SI units).
+
+    Attributes:
+        voxel_m: Voxel edge (one output point per surface voxel).
+        min_range_m: Nearest acceptable depth.
+        max_range_m: Farthest acceptable depth.
+        radius_m: Cylinder radius r (paper: 1 mm).
+        height_m: Cylinder height h (paper: 3 sigma + 5 mm = 20 mm).
+        buffer_s: Length of a round (live buffer), seconds of frame stamps.
+        min_points: Points a voxel needs in a round to be initialised.
+        normal_radius_m: Half-width of the neighbourhood whose points give a new voxel its normal (PCA);
+            it must be well above the depth noise (about 3 sigma), or the noise decides the normal.
+        camera_sigma_m: Camera depth sigma for the uncertainty model; None uses each voxel's spread.
+        omega_m: Calibration and robot error added to the uncertainty (paper: 0.7 mm).
+        min_observations: Voxels with fewer accepted points are left out of the cloud.
+        bbox_min: Lower corner of the bounding box (base frame); points outside are dropped.
+        bbox_max: Upper corner of the bounding box.
+        threads: Frames processed in parallel.
+    """
+
+    voxel_m: float = 0.002
+    min_range_m: float = 0.30
+    max_range_m: float = 0.45
+    radius_m: float = 0.001
+    height_m: float = 0.020
+    buffer_s: float = 5.0
+    min_points: int = 3
+    normal_radius_m: float = 0.006
+    camera_sigma_m: float | None = None
+    omega_m: float = 0.0007
+    min_observations: int = 1
+    bbox_min: tuple[float, float, float] | None = None
+    bbox_max: tuple[float, float, float] | None = None
+    threads: int = 2
+
+
+@dataclass
+class VoxelCloud:
+    """The merged cloud: one row per surface voxel (base frame, metres)."""
+
+    keys: np.ndarray
+    points: np.ndarray
+    normals: np.ndarray
+    n: np.ndarray
+    sigma: np.ndarray
+    uncertainty: np.ndarray
+    bound95: np.ndarray
+    counts: dict[str, int] = field(default_factory=dict)
+
+
+def _table(capacity: int) -> tuple[np.ndarray, np.ndarray]:
+    return np.full(capacity, k.EMPTY, np.int64), np.full(capacity, k.EMPTY, np.int64)
+
+
+def _grown(array: np.ndarray, rows: int, fill: float | bool | np.integer[Any] = 0) -> np.ndarray:
+    out = np.full((rows, *array.shape[1:]), fill, dtype=array.dtype)
+    out[: len(array)] = array
+    return out
+
+
+class _Pending:
+    """One thread's pending table: sums of the points of voxels not yet initialised."""
+
+    def __init__(self, rows: int) -> None:
+        self.keys, self.vals = _table(4 * rows)
+        self.stats = np.zeros((rows, STAT_COLUMNS))
+        self.used = 0
+
+    def grow_if_needed(self, headroom: int) -> None:
+        if self.used + headroom <= len(self.stats):
+            return
+        rows = max(2 * len(self.stats), self.used + headroom)
+        keys, stats = self.rows()
+        self.keys, self.vals = _table(4 * rows)
+        self.stats = np.zeros((rows, STAT_COLUMNS))
+        k.insert_all(self.keys, self.vals, keys, 0)
+        self.stats[: len(keys)] = stats
+
+    def rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """(keys, stats) of the used rows, in row order."""
+        filled = self.keys != k.EMPTY
+        order = np.argsort(self.vals[filled])
+        return self.keys[filled][order], self.stats[self.vals[filled][order]]
+
+    def clear(self) -> None:
+        self.keys.fill(k.EMPTY)
+        self.vals.fill(k.EMPTY)
+        self.stats.fill(0.0)
+        self.used = 0
+
+
+class CylinderMerge:
+    """Streaming cylinder merge: ``add`` frames in stamp order, then ``finish``."""
+
+    def __init__(self, camera: CameraIntrinsics, settings: CylinderSettings = CylinderSettings()) -> None:
+        self.camera, self.s = camera, settings
+        self.rays = np.ascontiguousarray(camera.rays, dtype=np.float64)
+        lo = settings.bbox_min or (-np.inf,) * 3
+        hi = settings.bbox_max or (np.inf,) * 3
+        self.limits = np.array([settings.min_range_m, settings.max_range_m, *lo, *hi], dtype=np.float64)
+        self.n_voxels = 0
+        self.vkeys, self.vvals = _table(1 << 16)
+        self.akeys, self.aheads = _table(1 << 18)
+        self.link_next = np.full(1 << 17, k.EMPTY, np.int64)
+        self.link_voxel = np.full(1 << 17, k.EMPTY, np.int64)
+        self.n_links = 0
+        # Every point summed at initialisation time, in coarse cells about normal_radius_m a side, kept
+        # so that a voxel initialised late still gets its normal from all the surface around it.
+        self.factor = max(1, round(settings.normal_radius_m / settings.voxel_m))
+        self.hkeys, self.hvals = _table(1 << 16)
+        self.hood = np.zeros((1 << 14, STAT_COLUMNS))
+        self.n_hood = 0
+        self.keys = np.zeros(0, np.int64)
+        self.centroid = np.zeros((0, 3))
+        self.normal = np.zeros((0, 3))
+        self.anchor = np.zeros((0, 3))
+        self.active = np.zeros(0, np.bool_)
+        self.sums = np.zeros((0, 6))
+        self.threads = max(1, settings.threads)
+        self.acc = [np.zeros((0, 6)) for _ in range(self.threads)]
+        self.pending = [_Pending(1 << 16) for _ in range(self.threads)]
+        self.buffer: list[PosedFrame] = []
+        self.round_start: int | None = None
+        self.counts = {"frames": 0, "rounds": 0, "points_in_range": 0, "points_used": 0, "suppressed": 0}
+        self.pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+
+    # --- streaming ----------------------------------------------------------------------------
+
+    def add_many(self, frames: list[PosedFrame]) -> None:
+        """Add up to ``threads`` frames at once (processed in parallel)."""
+        for start in range(0, len(frames), self.threads):
+            batch = frames[start : start + self.threads]
+            if (
+                self.round_start is not None
+                and batch[-1].stamp_ns - self.round_start >= self.s.buffer_s * 1e9
+            ):
+                for frame in batch:
+                    self.add(frame)
+                continue
+            self._pass(batch, first_voxel=0, collect=True)
+            self._buffer(batch)
+
+    def add(self, frame: PosedFrame) -> None:
+        """Add one frame; closes the round first when the frame starts a new one."""
+        if self.round_start is not None and frame.stamp_ns - self.round_start >= self.s.buffer_s * 1e9:
+            self.end_round()
+        self._pass([frame], first_voxel=0, collect=True)
+        self._buffer([frame])
+
+    def _buffer(self, frames: list[PosedFrame]) -> None:
+        if self.round_start is None:
+            self.round_start = frames[0].stamp_ns
+        self.buffer.extend(frames)
+        self.counts["frames"] += len(frames)
+
+    def finish(self) -> VoxelCloud:
+        """Close the last round and return the cloud."""
+        if self.buffer:
+            self.end_round()
+        if self.pool is not None:
+            self.pool.shutdown()
+        return self.cloud()
+
+    # --- per-frame pass ----------------------------------------------------------------------
+
+    def _pass(self, frames: list[PosedFrame], first_voxel: int, collect: bool) -> None:
+        for pend in self.pending:
+            pend.grow_if_needed(self.camera.width * self.camera.height // 4 + 1024)
+        jobs = [(frame, slot) for slot, frame in enumerate(frames)]
+        if self.pool is not None and len(jobs) > 1:
+            results = list(self.pool.map(lambda job: self._run(job[0], job[1], first_voxel, collect), jobs))
+        else:
+            results = [self._run(frame, slot, first_voxel, collect) for frame, slot in jobs]
+        for (in_range, used, pend_used), (_, slot) in zip(results, jobs, strict=True):
+            if collect:
+                self.counts["points_in_range"] += in_range
+                self.pending[slot].used = pend_used
+            self.counts["points_used"] += used
+
+    def _run(self, frame: PosedFrame, slot: int, first_voxel: int, collect: bool) -> tuple[int, int, int]:
+        pend = self.pending[slot]
+        return k.accumulate_frame(
+            frame.depth,
+            frame.scale,
+            self.rays,
+            np.ascontiguousarray(frame.base_T_camera, np.float64),
+            self.limits,
+            self.s.voxel_m,
+            self.s.radius_m,
+            self.s.height_m / 2,
+            self.akeys,
+            self.aheads,
+            self.link_next,
+            self.link_voxel,
+            self.centroid,
+            self.normal,
+            self.anchor,
+            self.active,
+            first_voxel,
+            self.acc[slot],
+            self.vkeys,
+            self.vvals,
+            pend.keys,
+            pend.vals,
+            pend.stats,
+            collect,
+        )
+
+    # --- end of round ------------------------------------------------------------------------
+
+    def end_round(self) -> None:
+        """Initialise the round's new voxels, give them the round's points, discard the frames."""
+        self._apply(0)
+        first = self.n_voxels
+        self._initialise(*self._merged_pending())
+        if self.n_voxels > first:
+            for start in range(0, len(self.buffer), self.threads):
+                self._pass(self.buffer[start : start + self.threads], first_voxel=first, collect=False)
+            self._apply(first)
+        for pend in self.pending:
+            pend.clear()
+        self.buffer.clear()
+        self.round_start = None
+        self.counts["rounds"] += 1
+
+    def _apply(self, first: int) -> None:
+        """Add the threads' accumulators to the voxels from ``first`` on; move their centroids (eq. 11)."""
+        total = sum(acc[first : self.n_voxels] for acc in self.acc)
+        if not isinstance(total, np.ndarray) or not len(total):
+            return
+        sums = self.sums[first : self.n_voxels]
+        sums += total
+        seen = sums[:, 0] > 0
+        block = slice(first, self.n_voxels)
+        self.centroid[block][seen] = self.anchor[block][seen] + sums[seen, 1:4] / sums[seen, 0:1]
+        for acc in self.acc:
+            acc[first : self.n_voxels] = 0.0
+
+    def _merged_pending(self) -> tuple[np.ndarray, np.ndarray]:
+        """The threads' pending rows summed per key, keys in ascending order."""
+        parts = [pend.rows() for pend in self.pending]
+        keys = np.concatenate([p[0] for p in parts])
+        stats = np.concatenate([p[1] for p in parts])
+        unique, inverse = np.unique(keys, return_inverse=True)
+        merged = np.zeros((len(unique), STAT_COLUMNS))
+        np.add.at(merged, inverse, stats)
+        return unique, merged
+
+    def _initialise(self, keys: np.ndarray, stats: np.ndarray) -> None:
+        if not len(keys):
+            return
+        self._remember(keys, stats)
+        hood = k.neighbourhood_stats(keys, self.hood, self.hkeys, self.hvals, self.s.voxel_m, self.factor)
+        # A normal from a handful of points is noise: ask for a real neighbourhood.
+        ok = (stats[:, 0] >= self.s.min_points) & (hood[:, 0] >= MIN_NEIGHBOURHOOD)
+        keys, stats, hood = keys[ok], stats[ok], hood[ok]
+        normal, flat = _normals(hood)
+        keys, stats, hood, normal = keys[flat], stats[flat], hood[flat], normal[flat]
+        if not len(keys):
+            return
+        corner = _corners(keys) * self.s.voxel_m
+        own = corner + stats[:, 1:4] / stats[:, 0:1]
+        # Start the centroid on the plane fitted to the neighbourhood, not at the mean of the voxel's own
+        # points: noise puts those a layer above or below the surface, and a gate centred there would
+        # cut one tail of the noise and bias the voxel for good.
+        surface = corner + hood[:, 1:4] / hood[:, 0:1]
+        centroid = own - np.einsum("ij,ij->i", own - surface, normal)[:, None] * normal
+        claimed = k.on_existing_axis(
+            centroid,
+            normal,
+            self.centroid[: self.n_voxels],
+            self.active[: self.n_voxels],
+            self.vkeys,
+            self.vvals,
+            self.s.voxel_m,
+            self.s.height_m / 2,
+        )
+        self._reserve(self.n_voxels + len(keys))  # the voxel table must hold the claimed keys too
+        k.claim_all(self.vkeys, self.vvals, keys[claimed])
+        self.counts["claimed"] = self.counts.get("claimed", 0) + int(claimed.sum())
+        keep = ~claimed
+        self._append(keys[keep], centroid[keep], normal[keep], stats[keep, 0])
+
+    def _remember(self, keys: np.ndarray, stats: np.ndarray) -> None:
+        """Add a round's pending sums to the table of everything seen at initialisation time."""
+        need = self.n_hood + len(keys)
+        if need > len(self.hood):
+            self.hood = _grown(self.hood, max(need, 2 * len(self.hood)))
+        if 2 * need > len(self.hkeys):
+            filled = self.hkeys != k.EMPTY
+            old_keys, old_rows = self.hkeys[filled], self.hvals[filled]
+            self.hkeys, self.hvals = _table(1 << int(np.ceil(np.log2(4 * need))))
+            for key, row in zip(old_keys.tolist(), old_rows.tolist(), strict=True):
+                k.insert(self.hkeys, self.hvals, np.int64(key), np.int64(row))
+        self.n_hood = int(
+            k.add_coarse(
+                self.hkeys, self.hvals, self.hood, self.n_hood, keys, stats, self.s.voxel_m, self.factor
+            )
+        )
+
+    def _append(
+        self, keys: np.ndarray, centroid: np.ndarray, normal: np.ndarray, strength: np.ndarray
+    ) -> None:
+        first, count = self.n_voxels, len(keys)
+        self._reserve(first + count)
+        block = slice(first, first + count)
+        self.keys[block], self.centroid[block], self.anchor[block] = keys, centroid, centroid
+        self.normal[block], self.active[block] = normal, True
+        self.n_voxels = first + count
+        k.insert_all(self.vkeys, self.vvals, keys, first)
+        all_strength = np.zeros(self.n_voxels)
+        all_strength[block] = strength
+        self.counts["suppressed"] += int(
+            k.suppress_along_normals(
+                first,
+                self.centroid[: self.n_voxels],
+                self.normal[: self.n_voxels],
+                all_strength,
+                self.active[: self.n_voxels],
+                self.vkeys,
+                self.vvals,
+                self.s.voxel_m,
+                self.s.height_m / 2,
+            )
+        )
+        akeys, owners = k.axis_entries(
+            first,
+            self.centroid[: self.n_voxels],
+            self.normal[: self.n_voxels],
+            self.active[: self.n_voxels],
+            self.s.voxel_m,
+            self.s.height_m / 2,
+        )
+        self._reserve_links(self.n_links + len(akeys))
+        k.link_axis(akeys, owners, self.akeys, self.aheads, self.link_next, self.link_voxel, self.n_links)
+        self.n_links += len(akeys)
+
+    def _reserve(self, rows: int) -> None:
+        if rows > len(self.keys):
+            size = max(rows, 2 * len(self.keys), 1024)
+            self.keys = _grown(self.keys, size)
+            self.centroid, self.normal = _grown(self.centroid, size), _grown(self.normal, size)
+            self.anchor, self.active = _grown(self.anchor, size), _grown(self.active, size, False)
+            self.sums = _grown(self.sums, size)
+            self.acc = [_grown(acc, size) for acc in self.acc]
+        filled = int(np.count_nonzero(self.vkeys != k.EMPTY))
+        if 2 * (filled + rows - self.n_voxels) > len(self.vkeys):
+            claimed = self.vkeys[self.vvals == k.CLAIMED]
+            self.vkeys, self.vvals = _table(1 << int(np.ceil(np.log2(4 * (filled + rows)))))
+            k.insert_all(self.vkeys, self.vvals, self.keys[: self.n_voxels], 0)
+            k.claim_all(self.vkeys, self.vvals, claimed)
+
+    def _reserve_links(self, links: int) -> None:
+        if links > len(self.link_next):
+            size = max(links, 2 * len(self.link_next))
+            self.link_next = _grown(self.link_next, size, k.EMPTY)
+            self.link_voxel = _grown(self.link_voxel, size, k.EMPTY)
+        if 2 * links > len(self.akeys):
+            # Rehash the axis table: keys keep their list heads.
+            filled = self.akeys != k.EMPTY
+            keys, heads = self.akeys[filled], self.aheads[filled]
+            self.akeys, self.aheads = _table(1 << int(np.ceil(np.log2(4 * links))))
+            for key, head in zip(keys.tolist(), heads.tolist(), strict=True):
+                k.insert(self.akeys, self.aheads, np.int64(key), np.int64(head))
+
+    # --- output ------------------------------------------------------------------------------
+
+    def cloud(self) -> VoxelCloud:
+        """The merged cloud of the voxels seen so far."""
+        v = self.n_voxels
+        sums = self.sums[:v]
+        keep = self.active[:v] & (sums[:, 0] >= max(1, self.s.min_observations))
+        n = sums[keep, 0]
+        mean_s = sums[keep, 4] / n
+        spread = np.sqrt(np.maximum(sums[keep, 5] / n - mean_s**2, 0.0) * n / np.maximum(n - 1, 1))
+        spread[n < 2] = np.nan
+        sigma_model = spread if self.s.camera_sigma_m is None else np.full_like(spread, self.s.camera_sigma_m)
+        root = np.sqrt(n)
+        counts = {**self.counts, "voxels": int(v), "points": int(keep.sum())}
+        return VoxelCloud(
+            keys=self.keys[:v][keep],
+            points=self.centroid[:v][keep].copy(),
+            normals=self.normal[:v][keep].copy(),
+            n=n.astype(np.int64),
+            sigma=spread,
+            uncertainty=0.68 * sigma_model / root + self.s.omega_m,
+            bound95=1.96 * sigma_model / root + self.s.omega_m,
+            counts=counts,
+        )
+
+
+def _corners(keys: np.ndarray) -> np.ndarray:
+    """Integer voxel coordinates of packed keys, (N, 3)."""
+    return np.column_stack([((keys >> shift) & k.MASK) - k.BIAS for shift in (0, 21, 42)]).astype(np.float64)
+
+
+def _normals(hood: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit normals from neighbourhood sums, oriented to the cameras; and which are well defined."""
+    n = hood[:, 0]
+    mean = hood[:, 1:4] / n[:, None]
+    upper = hood[:, 4:10] / n[:, None]
+    cov = np.empty((len(n), 3, 3))
+    index = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
+    for col, (a, b) in enumerate(index):
+        cov[:, a, b] = cov[:, b, a] = upper[:, col] - mean[:, a] * mean[:, b]
+    values, vectors = np.linalg.eigh(cov)
+    normal = vectors[:, :, 0]  # eigh sorts ascending: the direction of least spread
+    flip = np.einsum("ij,ij->i", normal, hood[:, 10:13]) < 0
+    normal[flip] *= -1.0
+    # A patch must be flatter than it is wide for its normal to mean anything.
+    flat = values[:, 0] < 0.5 * values[:, 1]
+    return normal, flat

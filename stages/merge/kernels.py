@@ -1,0 +1,473 @@
+"""Compiled inner loops of the cylinder merge (numba; the per-point work is too hot for numpy).
+
+Hash tables are open-addressing arrays (power-of-two capacity, linear probing) mapping a packed voxel
+key to an index. Every kernel releases the GIL, so frames can be processed on several threads, each
+with its own accumulators.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+EMPTY = np.int64(-1)
+CLAIMED = np.int64(-2)  # a key on the axis of an existing voxel: never a voxel of its own
+BIAS = 1 << 20  # voxel coordinates are offset by 2^20 and packed in 21 bits each
+MASK = (1 << 21) - 1
+
+
+@nb.njit(cache=True, inline="always")
+def pack(ix: int, iy: int, iz: int) -> np.int64:
+    """Pack three voxel coordinates into one key."""
+    return np.int64(((ix + BIAS) & MASK) | (((iy + BIAS) & MASK) << 21) | (((iz + BIAS) & MASK) << 42))
+
+
+@nb.njit(cache=True, inline="always")
+def slot_of(key: np.int64, mask: int) -> np.int64:
+    """Home slot of a key (a multiplicative hash spreads neighbouring voxels)."""
+    h = np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)
+    # Back to int64 at once: numba promotes uint64 mixed with int64 to float64.
+    return np.int64((h >> np.uint64(29)) & np.uint64(mask))
+
+
+@nb.njit(cache=True)
+def lookup(table_keys: np.ndarray, table_vals: np.ndarray, key: np.int64) -> np.int64:
+    """Value stored for ``key``, or -1."""
+    mask = table_keys.shape[0] - 1
+    s = slot_of(key, mask)
+    while True:
+        k = table_keys[s]
+        if k == key:
+            return np.int64(table_vals[s])
+        if k == EMPTY:
+            return EMPTY
+        s = (s + 1) & mask
+
+
+@nb.njit(cache=True)
+def insert(table_keys: np.ndarray, table_vals: np.ndarray, key: np.int64, value: np.int64) -> np.int64:
+    """Store ``value`` for ``key`` unless present; return the value now stored (caller keeps load < 1/2)."""
+    mask = table_keys.shape[0] - 1
+    s = slot_of(key, mask)
+    while True:
+        k = table_keys[s]
+        if k == key:
+            return np.int64(table_vals[s])
+        if k == EMPTY:
+            table_keys[s] = key
+            table_vals[s] = value
+            return value
+        s = (s + 1) & mask
+
+
+@nb.njit(cache=True, nogil=True)
+def accumulate_frame(
+    depth: np.ndarray,
+    scale: float,
+    rays: np.ndarray,
+    pose: np.ndarray,
+    limits: np.ndarray,
+    voxel: float,
+    radius: float,
+    half_height: float,
+    axis_keys: np.ndarray,
+    axis_heads: np.ndarray,
+    link_next: np.ndarray,
+    link_voxel: np.ndarray,
+    centroid: np.ndarray,
+    normal: np.ndarray,
+    anchor: np.ndarray,
+    active: np.ndarray,
+    first_voxel: int,
+    acc: np.ndarray,
+    voxel_keys: np.ndarray,
+    voxel_vals: np.ndarray,
+    pend_keys: np.ndarray,
+    pend_vals: np.ndarray,
+    pend_stats: np.ndarray,
+    collect_pending: bool,
+) -> tuple[int, int, int]:
+    """Apply the cylinder rule of one frame's points to the voxels' accumulators.
+
+    Args:
+        depth: (H, W) uint16 depth counts.
+        scale: Metres per count.
+        rays: (H, W, 3) per-pixel rays (x/z, y/z, 1).
+        pose: base_T_camera.
+        limits: [zmin, zmax, xmin, ymin, zmin_box, xmax, ymax, zmax_box] (range, then bounding box).
+        voxel: Voxel edge, m.
+        radius: Cylinder radius r.
+        half_height: Half the cylinder height, h / 2.
+        axis_keys: Hash keys of the axis table (voxel key -> head of its list of voxels).
+        axis_heads: Hash values of the axis table.
+        link_next: Next link of each list entry (-1 ends a list).
+        link_voxel: Voxel of each list entry.
+        centroid: (V, 3) voxel centroids (fixed during a round: they are the gate centres).
+        normal: (V, 3) voxel normals.
+        anchor: (V, 3) voxel anchors (sums are kept relative to them for precision).
+        active: (V,) voxel is kept (not suppressed).
+        first_voxel: Only voxels with an id at least this are updated.
+        acc: (V, 6) accumulators: count, sum(x - a) (3), sum(s), sum(s^2), s = (x - a) . n.
+        voxel_keys: Hash keys of the voxel table (key -> voxel id).
+        voxel_vals: Hash values of the voxel table.
+        pend_keys: Hash keys of the pending table (keys of voxels not yet initialised).
+        pend_vals: Hash values of the pending table (row in pend_stats).
+        pend_stats: (P, 13) pending sums: count, sum x (3), sum xx^T upper (6), sum view (3), relative
+            to the voxel's corner.
+        collect_pending: Accumulate points of unknown voxels into the pending table.
+
+    Returns:
+        (points in range, points that updated a voxel, pending rows used).
+    """
+    height, width = depth.shape
+    in_range = 0
+    used = 0
+    n_pend = 0
+    for i in range(pend_vals.shape[0]):
+        if pend_keys[i] != EMPTY:
+            n_pend += 1
+    r2 = radius * radius
+    inv = 1.0 / voxel
+    cam = pose[:3, 3]
+    for v in range(height):
+        for u in range(width):
+            z = depth[v, u] * scale
+            if z < limits[0] or z > limits[1] or z <= 0.0:
+                continue
+            px = rays[v, u, 0] * z
+            py = rays[v, u, 1] * z
+            x0 = pose[0, 0] * px + pose[0, 1] * py + pose[0, 2] * z + pose[0, 3]
+            x1 = pose[1, 0] * px + pose[1, 1] * py + pose[1, 2] * z + pose[1, 3]
+            x2 = pose[2, 0] * px + pose[2, 1] * py + pose[2, 2] * z + pose[2, 3]
+            if (
+                x0 < limits[2]
+                or x1 < limits[3]
+                or x2 < limits[4]
+                or x0 > limits[5]
+                or x1 > limits[6]
+                or x2 > limits[7]
+            ):
+                continue
+            in_range += 1
+            ix = int(np.floor(x0 * inv))
+            iy = int(np.floor(x1 * inv))
+            iz = int(np.floor(x2 * inv))
+            key = pack(ix, iy, iz)
+            link = lookup(axis_keys, axis_heads, key)
+            hit = False
+            while link != EMPTY:
+                j = link_voxel[link]
+                link = link_next[link]
+                if j < first_voxel or not active[j]:
+                    continue
+                d0 = x0 - centroid[j, 0]
+                d1 = x1 - centroid[j, 1]
+                d2 = x2 - centroid[j, 2]
+                s = d0 * normal[j, 0] + d1 * normal[j, 1] + d2 * normal[j, 2]
+                if abs(s) > half_height or d0 * d0 + d1 * d1 + d2 * d2 - s * s > r2:
+                    continue
+                a0 = x0 - anchor[j, 0]
+                a1 = x1 - anchor[j, 1]
+                a2 = x2 - anchor[j, 2]
+                sa = a0 * normal[j, 0] + a1 * normal[j, 1] + a2 * normal[j, 2]
+                acc[j, 0] += 1.0
+                acc[j, 1] += a0
+                acc[j, 2] += a1
+                acc[j, 3] += a2
+                acc[j, 4] += sa
+                acc[j, 5] += sa * sa
+                hit = True
+            if hit:
+                used += 1
+            if not collect_pending or lookup(voxel_keys, voxel_vals, key) != EMPTY:
+                continue
+            if 2 * (n_pend + 1) > pend_keys.shape[0] or n_pend >= pend_stats.shape[0]:
+                continue  # table full: the caller grows it and these points are seen again next round
+            row = insert(pend_keys, pend_vals, key, np.int64(n_pend))
+            if row == n_pend:
+                n_pend += 1
+            q0 = x0 - ix * voxel
+            q1 = x1 - iy * voxel
+            q2 = x2 - iz * voxel
+            st = pend_stats[row]
+            st[0] += 1.0
+            st[1] += q0
+            st[2] += q1
+            st[3] += q2
+            st[4] += q0 * q0
+            st[5] += q0 * q1
+            st[6] += q0 * q2
+            st[7] += q1 * q1
+            st[8] += q1 * q2
+            st[9] += q2 * q2
+            st[10] += cam[0] - x0
+            st[11] += cam[1] - x1
+            st[12] += cam[2] - x2
+    return in_range, used, n_pend
+
+
+@nb.njit(cache=True)
+def add_coarse(
+    table_keys: np.ndarray,
+    table_vals: np.ndarray,
+    rows: np.ndarray,
+    used: int,
+    keys: np.ndarray,
+    stats: np.ndarray,
+    voxel: float,
+    factor: int,
+) -> int:
+    """Add fine voxels' sums (relative to their corners) to coarse cells of ``factor`` voxels a side.
+
+    Returns:
+        The coarse rows used.
+    """
+    for i in range(keys.shape[0]):
+        key = keys[i]
+        ix = int(key & MASK) - BIAS
+        iy = int((key >> 21) & MASK) - BIAS
+        iz = int((key >> 42) & MASK) - BIAS
+        cx, cy, cz = ix // factor, iy // factor, iz // factor
+        row = insert(table_keys, table_vals, pack(cx, cy, cz), np.int64(used))
+        if row == used:
+            used += 1
+        _shift_add(
+            rows[row],
+            stats[i],
+            (ix - cx * factor) * voxel,
+            (iy - cy * factor) * voxel,
+            (iz - cz * factor) * voxel,
+        )
+    return used
+
+
+@nb.njit(cache=True)
+def neighbourhood_stats(
+    keys: np.ndarray,
+    coarse: np.ndarray,
+    table_keys: np.ndarray,
+    table_vals: np.ndarray,
+    voxel: float,
+    factor: int,
+) -> np.ndarray:
+    """Sum, for each voxel, the coarse cells around its own (3 x 3 x 3 of ``factor`` voxels a side).
+
+    Returns:
+        (P, 13) count, sum x (3), sum xx^T upper (6) and sum view (3), with x in the frame of the
+        voxel's own corner so the covariance keeps its precision.
+    """
+    out = np.zeros((keys.shape[0], coarse.shape[1]))
+    size = factor * voxel
+    for p in range(keys.shape[0]):
+        key = keys[p]
+        ix = int(key & MASK) - BIAS
+        iy = int((key >> 21) & MASK) - BIAS
+        iz = int((key >> 42) & MASK) - BIAS
+        cx, cy, cz = ix // factor, iy // factor, iz // factor
+        for dx in range(-1, 2):
+            for dy in range(-1, 2):
+                for dz in range(-1, 2):
+                    q = lookup(table_keys, table_vals, pack(cx + dx, cy + dy, cz + dz))
+                    if q == EMPTY:
+                        continue
+                    # Coarse cell corner relative to this voxel's corner.
+                    o0 = (cx + dx) * size - ix * voxel
+                    o1 = (cy + dy) * size - iy * voxel
+                    o2 = (cz + dz) * size - iz * voxel
+                    _shift_add(out[p], coarse[q], o0, o1, o2)
+    return out
+
+
+@nb.njit(cache=True, inline="always")
+def _shift_add(out: np.ndarray, st: np.ndarray, o0: float, o1: float, o2: float) -> None:
+    """Add neighbour sums ``st`` whose corner is offset by (o0, o1, o2) from ours."""
+    n = st[0]
+    s0, s1, s2 = st[1] + n * o0, st[2] + n * o1, st[3] + n * o2
+    out[0] += n
+    out[1] += s0
+    out[2] += s1
+    out[3] += s2
+    # sum (q + o)(q + o)^T = sum qq^T + o sum q^T + sum q o^T + n o o^T
+    out[4] += st[4] + 2 * o0 * st[1] + n * o0 * o0
+    out[5] += st[5] + o0 * st[2] + o1 * st[1] + n * o0 * o1
+    out[6] += st[6] + o0 * st[3] + o2 * st[1] + n * o0 * o2
+    out[7] += st[7] + 2 * o1 * st[2] + n * o1 * o1
+    out[8] += st[8] + o1 * st[3] + o2 * st[2] + n * o1 * o2
+    out[9] += st[9] + 2 * o2 * st[3] + n * o2 * o2
+    out[10] += st[10]
+    out[11] += st[11]
+    out[12] += st[12]
+
+
+@nb.njit(cache=True)
+def suppress_along_normals(
+    first: int,
+    centroid: np.ndarray,
+    normal: np.ndarray,
+    strength: np.ndarray,
+    active: np.ndarray,
+    voxel_keys: np.ndarray,
+    voxel_vals: np.ndarray,
+    voxel: float,
+    half_height: float,
+) -> int:
+    """Deactivate new voxels that sit on the axis of a stronger voxel (noise stacked along the normal).
+
+    A new voxel is suppressed when, walking its own axis within +-h/2, it meets an active voxel that is
+    older, or new with more points (ties: lower id), whose centroid lies within one voxel of the axis.
+
+    Returns:
+        How many voxels were suppressed.
+    """
+    suppressed = 0
+    steps = int(np.ceil(half_height / (0.5 * voxel)))
+    inv = 1.0 / voxel
+    for i in range(first, centroid.shape[0]):
+        if not active[i]:
+            continue
+        last = EMPTY
+        for k in range(-steps, steps + 1):
+            t = k * 0.5 * voxel
+            key = pack(
+                int(np.floor((centroid[i, 0] + t * normal[i, 0]) * inv)),
+                int(np.floor((centroid[i, 1] + t * normal[i, 1]) * inv)),
+                int(np.floor((centroid[i, 2] + t * normal[i, 2]) * inv)),
+            )
+            if key == last:
+                continue
+            last = key
+            j = lookup(voxel_keys, voxel_vals, key)
+            if j < 0 or j == i or not active[j]:
+                continue
+            if j >= first and (strength[j] < strength[i] or (strength[j] == strength[i] and j > i)):
+                continue
+            d0 = centroid[j, 0] - centroid[i, 0]
+            d1 = centroid[j, 1] - centroid[i, 1]
+            d2 = centroid[j, 2] - centroid[i, 2]
+            s = d0 * normal[i, 0] + d1 * normal[i, 1] + d2 * normal[i, 2]
+            if d0 * d0 + d1 * d1 + d2 * d2 - s * s < voxel * voxel:
+                active[i] = False
+                suppressed += 1
+                break
+    return suppressed
+
+
+@nb.njit(cache=True)
+def on_existing_axis(
+    centroid: np.ndarray,
+    normal: np.ndarray,
+    voxel_centroid: np.ndarray,
+    active: np.ndarray,
+    voxel_keys: np.ndarray,
+    voxel_vals: np.ndarray,
+    voxel: float,
+    half_height: float,
+) -> np.ndarray:
+    """Which candidate voxels have an existing active voxel within one voxel of their axis (+-h/2).
+
+    Such candidates are depth noise around a surface already represented: they are not allocated.
+    """
+    steps = int(np.ceil(half_height / (0.5 * voxel)))
+    inv = 1.0 / voxel
+    out = np.zeros(centroid.shape[0], np.bool_)
+    for i in range(centroid.shape[0]):
+        last = EMPTY
+        for k in range(-steps, steps + 1):
+            t = k * 0.5 * voxel
+            key = pack(
+                int(np.floor((centroid[i, 0] + t * normal[i, 0]) * inv)),
+                int(np.floor((centroid[i, 1] + t * normal[i, 1]) * inv)),
+                int(np.floor((centroid[i, 2] + t * normal[i, 2]) * inv)),
+            )
+            if key == last:
+                continue
+            last = key
+            j = lookup(voxel_keys, voxel_vals, key)
+            if j < 0 or not active[j]:
+                continue
+            d0 = voxel_centroid[j, 0] - centroid[i, 0]
+            d1 = voxel_centroid[j, 1] - centroid[i, 1]
+            d2 = voxel_centroid[j, 2] - centroid[i, 2]
+            s = d0 * normal[i, 0] + d1 * normal[i, 1] + d2 * normal[i, 2]
+            if d0 * d0 + d1 * d1 + d2 * d2 - s * s < voxel * voxel:
+                out[i] = True
+                break
+    return out
+
+
+@nb.njit(cache=True)
+def claim_all(table_keys: np.ndarray, table_vals: np.ndarray, keys: np.ndarray) -> None:
+    """Mark keys as claimed by existing voxels."""
+    for i in range(keys.shape[0]):
+        insert(table_keys, table_vals, keys[i], CLAIMED)
+
+
+@nb.njit(cache=True)
+def axis_entries(
+    first: int, centroid: np.ndarray, normal: np.ndarray, active: np.ndarray, voxel: float, half_height: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The keys along each new active voxel's axis within +-h/2 (the paper's neighbour set N_i).
+
+    Returns:
+        (keys, voxel ids), one row per distinct key on each axis.
+    """
+    steps = int(np.ceil(half_height / (0.5 * voxel)))
+    count = 0
+    for i in range(first, centroid.shape[0]):
+        if active[i]:
+            count += 2 * steps + 1
+    keys = np.empty(count, np.int64)
+    owners = np.empty(count, np.int64)
+    n = 0
+    inv = 1.0 / voxel
+    for i in range(first, centroid.shape[0]):
+        if not active[i]:
+            continue
+        last = EMPTY
+        for k in range(-steps, steps + 1):
+            t = k * 0.5 * voxel
+            key = pack(
+                int(np.floor((centroid[i, 0] + t * normal[i, 0]) * inv)),
+                int(np.floor((centroid[i, 1] + t * normal[i, 1]) * inv)),
+                int(np.floor((centroid[i, 2] + t * normal[i, 2]) * inv)),
+            )
+            if key != last:
+                keys[n] = key
+                owners[n] = i
+                n += 1
+                last = key
+    return keys[:n], owners[:n]
+
+
+@nb.njit(cache=True)
+def link_axis(
+    keys: np.ndarray,
+    owners: np.ndarray,
+    axis_keys: np.ndarray,
+    axis_heads: np.ndarray,
+    link_next: np.ndarray,
+    link_voxel: np.ndarray,
+    start: int,
+) -> None:
+    """Prepend (key -> voxel) entries to the axis table's lists, from link slot ``start`` on."""
+    for e in range(keys.shape[0]):
+        slot = start + e
+        link_voxel[slot] = owners[e]
+        head = insert(axis_keys, axis_heads, keys[e], np.int64(slot))
+        if head != slot:
+            # Key already has a list: make this entry its new head.
+            mask = axis_keys.shape[0] - 1
+            s = slot_of(keys[e], mask)
+            while axis_keys[s] != keys[e]:
+                s = (s + 1) & mask
+            link_next[slot] = axis_heads[s]
+            axis_heads[s] = slot
+        else:
+            link_next[slot] = EMPTY
+
+
+@nb.njit(cache=True)
+def insert_all(table_keys: np.ndarray, table_vals: np.ndarray, keys: np.ndarray, first: int) -> None:
+    """Insert keys[i] -> first + i."""
+    for i in range(keys.shape[0]):
+        insert(table_keys, table_vals, keys[i], np.int64(first + i))

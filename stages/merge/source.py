@@ -1,0 +1,92 @@
+"""Posed depth frames for merging: from ingest artefacts (offline) or from drivers (streaming).
+
+Either way a merge sees an iterator of :class:`PosedFrame` and the camera intrinsics; it never needs
+the whole recording in memory.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from cellscan.recordings.camera import CameraIntrinsics
+from cellscan.stages.errors import StageError
+from cellscan.stages.ingest import read_depth
+
+
+class MergeError(StageError):
+    """The inputs cannot be merged."""
+
+
+@dataclass(frozen=True)
+class PosedFrame:
+    """One depth frame with its pose.
+
+    Attributes:
+        index: Frame index (ingest's).
+        stamp_ns: Camera stamp, ns.
+        depth: (height, width) depth as recorded: uint16 counts or float32 metres; 0 or NaN = no data.
+        scale: Metres per unit of ``depth`` (1.0 for float metres).
+        base_T_camera: Camera pose in the robot base frame.
+    """
+
+    index: int
+    stamp_ns: int
+    depth: np.ndarray
+    scale: float
+    base_T_camera: np.ndarray
+
+    @property
+    def depth_m(self) -> np.ndarray:
+        """Depth in metres, float32."""
+        return self.depth.astype(np.float32) * np.float32(self.scale)
+
+
+def read_camera(ingest_dir: Path) -> tuple[CameraIntrinsics, float]:
+    """Intrinsics and depth scale from ``camera.parquet``."""
+    path = ingest_dir / "camera.parquet"
+    if not path.is_file():
+        raise MergeError(f"{path}: missing; run `cellscan ingest` into this workspace first")
+    row = pq.read_table(path).to_pylist()[0]
+    keys = ("width", "height", "fx", "fy", "cx", "cy", "distortion_model", "frame_id")
+    camera = CameraIntrinsics(**{k: row[k] for k in keys}, distortion=tuple(row["distortion"]))
+    return camera, float(row["depth_scale"])
+
+
+def read_poses(ingest_dir: Path) -> dict[int, np.ndarray]:
+    """``base_T_camera`` by frame index from ``poses.parquet``.
+
+    Raises:
+        MergeError: No pose has a camera transform (no joint states or no hand-eye).
+    """
+    table = pq.read_table(ingest_dir / "poses.parquet", columns=["index", "base_T_camera"])
+    poses = {
+        int(i): np.asarray(m, dtype=np.float64).reshape(4, 4)
+        for i, m in zip(
+            table.column("index").to_pylist(), table.column("base_T_camera").to_pylist(), strict=True
+        )
+        if m is not None
+    }
+    if not poses:
+        raise MergeError(
+            f"{ingest_dir / 'poses.parquet'}: no frame has a base_T_camera (the recording had no joint "
+            "states, or no hand-eye was known); give --flange-T-camera to ingest"
+        )
+    return poses
+
+
+def ingest_frames(ingest_dir: Path, batch: int = 16) -> Iterator[PosedFrame]:
+    """Stream the posed frames of an ingest folder, a Parquet row group at a time."""
+    _, scale = read_camera(ingest_dir)
+    poses = read_poses(ingest_dir)
+    frames = pq.ParquetFile(ingest_dir / "frames.parquet")
+    for record_batch in frames.iter_batches(batch_size=batch):
+        for row in record_batch.to_pylist():
+            pose = poses.get(int(row["index"]))
+            if pose is None:
+                continue
+            yield PosedFrame(int(row["index"]), int(row["stamp_ns"]), read_depth(row), scale, pose)

@@ -1,0 +1,246 @@
+"""The merge stage: ingest artefacts in, ``cloud.ply`` and ``voxels.parquet`` out.
+
+``method`` picks the paper's cylinder merge or one of the baselines it is compared with (the paper's
+Table 2): ``append`` (B1/B2: every point appended, voxel down-sampled), ``append_range`` (B3: the same
+after the acceptable range filter) and ``tsdf`` (Open3D's TSDF integration, what practitioners would
+pick instead).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from cellscan.stages.merge import kernels as k
+from cellscan.stages.merge.cylinder import CylinderMerge, CylinderSettings, VoxelCloud
+from cellscan.stages.merge.ply import write_ply
+from cellscan.stages.merge.source import MergeError, PosedFrame, ingest_frames, read_camera
+
+Method = Literal["cylinder", "append", "append_range", "tsdf"]
+METHODS: tuple[Method, ...] = ("cylinder", "append", "append_range", "tsdf")
+OUTPUTS = ("cloud.ply", "voxels.parquet")
+Progress = Callable[[int, int], None]
+
+
+@dataclass(frozen=True)
+class MergeSettings:
+    """Parameters of the merge stage.
+
+    Attributes:
+        method: Which merge to run.
+        cylinder: Parameters of the cylinder merge; its voxel size, range and bounding box also apply
+            to the baselines.
+    """
+
+    method: Method = "cylinder"
+    cylinder: CylinderSettings = field(default_factory=CylinderSettings)
+
+    def to_params(self) -> dict[str, Any]:
+        """JSON-ready parameters for the manifest."""
+        return {"method": self.method, **asdict(self.cylinder)}
+
+
+@dataclass(frozen=True)
+class FollowSettings:
+    """Parameters of a streaming merge of a replayed recording."""
+
+    merge: MergeSettings = field(default_factory=MergeSettings)
+    pace: Literal["recorded", "fast"] = "recorded"
+    flange_T_camera: tuple[float, ...] | None = None
+    time_offset_s: float = 0.0
+
+    def to_params(self) -> dict[str, Any]:
+        """JSON-ready parameters for the manifest."""
+        return {
+            **self.merge.to_params(),
+            "pace": self.pace,
+            "flange_T_camera": self.flange_T_camera,
+            "time_offset_s": self.time_offset_s,
+            "follow": True,
+        }
+
+
+@dataclass
+class MergeSummary:
+    """What the merge did."""
+
+    counts: dict[str, Any] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+
+def merge_frames(
+    frames: Iterable[PosedFrame],
+    camera: Any,
+    settings: MergeSettings,
+    progress: Callable[[int], None] | None = None,
+) -> VoxelCloud:
+    """Merge posed frames with the chosen method (streaming: frames are consumed as they come)."""
+    if settings.method == "cylinder":
+        merger = CylinderMerge(camera, settings.cylinder)
+        batch: list[PosedFrame] = []
+        done = 0
+        for frame in frames:
+            batch.append(frame)
+            if len(batch) == merger.threads:
+                merger.add_many(batch)
+                done += len(batch)
+                batch = []
+                if progress is not None:
+                    progress(done)
+        merger.add_many(batch)
+        return merger.finish()
+    return _baseline(settings.method, _counted(frames, progress), camera, settings.cylinder)
+
+
+def _baseline(method: Method, frames: Iterable[PosedFrame], camera: Any, s: CylinderSettings) -> VoxelCloud:
+    """Run a baseline with the cylinder merge's voxel size, range and bounding box."""
+    from cellscan.stages.merge import baselines
+
+    options = baselines.BaselineSettings(
+        voxel_m=s.voxel_m,
+        min_range_m=s.min_range_m,
+        max_range_m=s.max_range_m,
+        bbox_min=s.bbox_min,
+        bbox_max=s.bbox_max,
+    )
+    if method == "append":
+        cloud = baselines.append_voxel(frames, camera, options)
+    elif method == "append_range":
+        cloud = baselines.append_range(frames, camera, options)
+    else:
+        cloud = baselines.tsdf(frames, camera, options, range_filter=False)
+    points = cloud.points
+    count = len(points)
+    nan = np.full(count, np.nan)
+    normals = cloud.normals if cloud.normals is not None else np.full((count, 3), np.nan)
+    n = cloud.counts.astype(np.int64) if cloud.counts is not None else np.zeros(count, np.int64)
+    cells = np.floor(points / s.voxel_m).astype(np.int64)
+    keys = (
+        ((cells[:, 0] + k.BIAS) & k.MASK)
+        | (((cells[:, 1] + k.BIAS) & k.MASK) << 21)
+        | (((cells[:, 2] + k.BIAS) & k.MASK) << 42)
+    )
+    counts = {"frames": cloud.frames, "points": count}
+    return VoxelCloud(keys, points, normals, n, nan, nan.copy(), nan.copy(), counts)
+
+
+def _counted(frames: Iterable[PosedFrame], progress: Callable[[int], None] | None) -> Iterator[PosedFrame]:
+    for done, frame in enumerate(frames, 1):
+        yield frame
+        if progress is not None:
+            progress(done)
+
+
+def merge(
+    ingest_dir: Path, settings: MergeSettings, out_dir: Path, progress: Progress | None = None
+) -> MergeSummary:
+    """Merge the frames of ``ingest_dir`` into ``out_dir/cloud.ply`` and ``out_dir/voxels.parquet``.
+
+    Raises:
+        MergeError: The ingest artefacts are missing, hold no posed frame, or nothing survives the
+            range and bounding-box filters.
+    """
+    camera, _ = read_camera(ingest_dir)
+    total = pq.ParquetFile(ingest_dir / "frames.parquet").metadata.num_rows
+    t0 = time.perf_counter()
+    cloud = merge_frames(
+        ingest_frames(ingest_dir),
+        camera,
+        settings,
+        None if progress is None else lambda d: progress(d, total),
+    )
+    seconds = time.perf_counter() - t0
+    if not len(cloud.points):
+        raise MergeError(
+            f"{ingest_dir}: no point survived the merge (range {settings.cylinder.min_range_m}-"
+            f"{settings.cylinder.max_range_m} m, bounding box "
+            f"{settings.cylinder.bbox_min}..{settings.cylinder.bbox_max})"
+        )
+    write_cloud(out_dir / "cloud.ply", cloud, settings.method)
+    write_voxels(out_dir / "voxels.parquet", cloud)
+    frames = int(cloud.counts.get("frames", 0))
+    counts: dict[str, Any] = {**cloud.counts, "method": settings.method, "seconds_merge": round(seconds, 3)}
+    counts["frames_per_second"] = round(frames / seconds, 1) if seconds > 0 else None
+    summary = MergeSummary(counts=counts)
+    if frames < total:
+        summary.warnings.append(f"{total - frames} of {total} frames have no camera pose and were not merged")
+    return summary
+
+
+def merge_follow(recording: Path, settings: FollowSettings, out_dir: Path) -> MergeSummary:
+    """Merge ``recording`` while it is replayed through the driver interfaces; same outputs as ``merge``."""
+    from cellscan.recordings.drivers.replay import ReplayCamera
+    from cellscan.stages.merge.live import follow
+
+    if settings.merge.method != "cylinder":
+        raise MergeError(
+            f"--follow streams into the cylinder merge; method {settings.merge.method} reads WS/ingest"
+        )
+    with ReplayCamera(recording) as camera:
+        merger = CylinderMerge(camera.intrinsics, settings.merge.cylinder)  # type: ignore[attr-defined]
+    hand_eye = (
+        None if settings.flange_T_camera is None else np.asarray(settings.flange_T_camera).reshape(4, 4)
+    )
+    t0 = time.perf_counter()
+    cloud = follow(
+        recording, merger, pace=settings.pace, flange_T_camera=hand_eye, time_offset_s=settings.time_offset_s
+    )
+    seconds = time.perf_counter() - t0
+    if not len(cloud.points):
+        raise MergeError(f"{recording}: no point survived the live merge")
+    write_cloud(out_dir / "cloud.ply", cloud, "cylinder (live)")
+    write_voxels(out_dir / "voxels.parquet", cloud)
+    counts = {**cloud.counts, "method": "cylinder", "seconds_merge": round(seconds, 3)}
+    counts["frames_per_second"] = round(cloud.counts["frames"] / seconds, 1) if seconds > 0 else None
+    summary = MergeSummary(counts=counts)
+    for reason in ("before_joint_data", "after_joint_data", "frames_dropped"):
+        if cloud.counts.get(reason):
+            summary.warnings.append(f"{cloud.counts[reason]} frames not merged: {reason.replace('_', ' ')}")
+    return summary
+
+
+def write_cloud(path: Path, cloud: VoxelCloud, method: str) -> None:
+    """The merged cloud as binary PLY in the robot base frame, metres."""
+    columns: dict[str, np.ndarray] = {
+        "x": cloud.points[:, 0],
+        "y": cloud.points[:, 1],
+        "z": cloud.points[:, 2],
+        "nx": cloud.normals[:, 0].astype(np.float32),
+        "ny": cloud.normals[:, 1].astype(np.float32),
+        "nz": cloud.normals[:, 2].astype(np.float32),
+        "n": cloud.n.astype(np.int32),
+        "sigma": cloud.sigma.astype(np.float32),
+        "uncertainty": cloud.uncertainty.astype(np.float32),
+        "bound95": cloud.bound95.astype(np.float32),
+    }
+    write_ply(path, columns, [f"cellscan merge method={method}", "frame robot base, metres"])
+
+
+def write_voxels(path: Path, cloud: VoxelCloud) -> None:
+    """Per voxel: key, centroid, normal, n, spread, predicted uncertainty and bound."""
+    table = pa.table(
+        {
+            "key": pa.array(cloud.keys, pa.int64()),
+            "x": cloud.points[:, 0],
+            "y": cloud.points[:, 1],
+            "z": cloud.points[:, 2],
+            "nx": cloud.normals[:, 0],
+            "ny": cloud.normals[:, 1],
+            "nz": cloud.normals[:, 2],
+            "n": pa.array(cloud.n, pa.int64()),
+            "sigma_m": cloud.sigma,
+            "uncertainty_m": cloud.uncertainty,
+            "bound95_m": cloud.bound95,
+        }
+    )
+    tmp = path.with_name(f".{path.name}.tmp")
+    pq.write_table(table, tmp, compression="zstd")
+    tmp.replace(path)

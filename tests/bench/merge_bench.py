@@ -1,0 +1,250 @@
+"""Merge benchmark: accuracy, speed, memory and uncertainty honesty, beside Open3D TSDF in one run.
+
+- Accuracy: simulated scans (ground truth) of parts A and D, at the D415 noise formula and at the
+  paper's sigma = 5 mm, merged by the cylinder merge and by the baselines at the same voxel size;
+  mean, RMS, p95 and max distance to the true surface, and coverage of the observable surface.
+- Speed: frames per second of the whole merge (reading the ingest artefacts included) at 848x480 and
+  1280x720, as a ratio to TSDF integration on the same frames.
+- Memory: peak RSS of the merge for 300, 900 and 2700 frames of the same scan (its frames fed 1, 3
+  and 9 times, stamps continuing).
+- Uncertainty honesty: share of points whose true error is within the predicted 95 % bound, and the
+  error against n (log-log data and an SVG plot).
+
+Run: ``make bench`` (or ``python -m tests.bench.merge_bench --out FILE``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+BENCH_DIR = Path(__file__).resolve().parents[2] / "bench" / "work"
+METHODS = ("cylinder", "tsdf", "tsdf_range", "append", "append_range")
+
+
+def scan(scene: str, noise: str, width: int, height: int, frames: int) -> Path:
+    """A simulated scan, ingested (generated once under bench/work)."""
+    from cellscan.pipeline.runner import run_stage
+    from cellscan.recordings.sim.depth_camera import DepthNoiseModel
+    from cellscan.recordings.sim.scan import SimScanSpec, simulate_capture
+    from cellscan.stages.ingest import IngestSettings
+
+    name = f"{scene}_{noise}_{width}x{height}_{frames}"
+    recording, ws = BENCH_DIR / name, BENCH_DIR / f"{name}.ws"
+    if not (recording / "metadata.yaml").exists():
+        BENCH_DIR.mkdir(parents=True, exist_ok=True)
+        model = DepthNoiseModel.preset(noise)  # type: ignore[arg-type]
+        spec = SimScanSpec(scene=scene, width=width, height=height, noise=model, seed=1)
+        simulate_capture(recording, spec, max_frames=frames)
+    run_stage(ws, "ingest", IngestSettings(), {"recording": recording})
+    return ws
+
+
+def merged(ws: Path, method: str, noise: str) -> tuple[Any, float]:
+    """Merge an ingested scan with a method; (cloud, seconds)."""
+    from cellscan.stages.merge import CylinderSettings, MergeSettings, merge_frames
+    from cellscan.stages.merge.source import ingest_frames, read_camera
+
+    camera, _ = read_camera(ws / "ingest")
+    # The cylinder's normals need a neighbourhood well above the noise: the paper's 5 mm needs ~15 mm.
+    cyl = CylinderSettings(normal_radius_m=0.016 if noise == "paper" else 0.006)
+    t0 = time.perf_counter()
+    if method == "tsdf_range":
+        from cellscan.stages.merge import baselines
+
+        options = baselines.BaselineSettings(
+            voxel_m=cyl.voxel_m, tsdf_trunc_m=0.015 if noise == "paper" else None
+        )
+        cloud = baselines.tsdf(ingest_frames(ws / "ingest"), camera, options, range_filter=True)
+    elif method == "tsdf" and noise == "paper":
+        from cellscan.stages.merge import baselines
+
+        options = baselines.BaselineSettings(voxel_m=cyl.voxel_m, tsdf_trunc_m=0.015)
+        cloud = baselines.tsdf(ingest_frames(ws / "ingest"), camera, options)
+    else:
+        settings = MergeSettings(method, cyl)  # type: ignore[arg-type]
+        return merge_frames(ingest_frames(ws / "ingest"), camera, settings), time.perf_counter() - t0
+    return cloud, time.perf_counter() - t0
+
+
+def accuracy_rows(frames: int) -> list[dict[str, Any]]:
+    """Accuracy of every method on every scan."""
+    from cellscan.recordings.sim.truth import read_truth_poses, truth_dir
+    from cellscan.stages.merge import evaluate
+    from cellscan.stages.merge.source import read_camera
+
+    rows = []
+    for scene in ("part_a", "part_d"):
+        for noise in ("d415", "paper"):
+            ws = scan(scene, noise, 848, 480, frames)
+            recording = ws.with_suffix("")
+            mesh_path = truth_dir(recording) / "scene.ply"
+            import open3d as o3d
+
+            mesh = o3d.io.read_triangle_mesh(mesh_path)
+            camera, _ = read_camera(ws / "ingest")
+            _, poses = read_truth_poses(recording)
+            observable = evaluate.observable_surface(
+                mesh, poses, camera, 0.30, 0.45, samples=100_000, stride=10
+            )
+            for method in METHODS:
+                cloud, seconds = merged(ws, method, noise)
+                acc = evaluate.accuracy(cloud.points, mesh)
+                row = {
+                    "scene": scene,
+                    "noise": noise,
+                    "method": method,
+                    "frames": frames,
+                    "points": len(cloud.points),
+                    **{k: round(v * 1e3, 4) for k, v in acc.items() if k.endswith("_m")},
+                    "coverage": round(evaluate.coverage(cloud.points, observable), 4),
+                    "fps": round(frames / seconds, 1),
+                }
+                if method == "cylinder":
+                    row.update(honesty(cloud, mesh))
+                rows.append(row)
+                print(json.dumps(row), file=sys.stderr)
+    return rows
+
+
+def honesty(cloud: Any, mesh: Any) -> dict[str, Any]:
+    """Share of points within their predicted 95 % bound (omega 0: the simulation has no kinematic
+    error; and the paper's omega 0.7 mm), and the error against n."""
+    from cellscan.stages.merge import evaluate
+
+    error = evaluate.surface_distances(cloud.points, mesh)
+    ok = np.isfinite(cloud.bound95)
+    bound0 = cloud.bound95[ok] - 0.0007  # the merge adds omega = 0.7 mm by default
+    return {
+        "within_bound95_omega0": round(evaluate.uncertainty_honesty(error[ok], bound0), 4),
+        "within_bound95_omega0.7mm": round(evaluate.uncertainty_honesty(error[ok], cloud.bound95[ok]), 4),
+        "error_vs_n": [
+            [float(a), float(b) * 1e3, int(c)]
+            for a, b, c in evaluate.error_vs_n(error[ok], cloud.n[ok], bins=10)
+        ],
+    }
+
+
+CHILD = """
+import sys, time, numpy as np, dataclasses
+from pathlib import Path
+from cellscan.stages.merge import MergeSettings, CylinderSettings, merge_frames, baselines
+from cellscan.stages.merge.source import ingest_frames, read_camera
+ws, method, repeat = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3])
+camera, _ = read_camera(ws)
+span = None
+def frames():
+    global span
+    stamps = []
+    for r in range(repeat):
+        for f in ingest_frames(ws):
+            stamps.append(f.stamp_ns)
+            offset = 0 if span is None else r * span
+            yield dataclasses.replace(f, stamp_ns=f.stamp_ns + offset)
+        if span is None:
+            span = stamps[-1] - stamps[0] + 33_333_333
+# Warm up (numba compiles or loads its cache on the first call), outside the timing.
+merge_frames(iter([next(ingest_frames(ws))] * 2), camera, MergeSettings("cylinder"))
+t0 = time.perf_counter()
+if method == "tsdf_range":
+    cloud = baselines.tsdf(frames(), camera, baselines.BaselineSettings(), range_filter=True)
+    n = cloud.frames
+else:
+    cloud = merge_frames(frames(), camera, MergeSettings(method))
+    n = cloud.counts["frames"]
+dt = time.perf_counter() - t0
+print(n, dt, int(open('/proc/self/status').read().split('VmHWM:')[1].split()[0]), len(cloud.points))
+"""
+
+
+def child(ws: Path, method: str, repeat: int = 1) -> dict[str, float]:
+    """Merge in a fresh interpreter: frames, fps, peak RSS (MiB, the child's own VmHWM), points."""
+    out = subprocess.run(
+        [sys.executable, "-c", CHILD, str(ws / "ingest"), method, str(repeat)],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    frames, seconds, rss, points = out.stdout.split()
+    return {
+        "frames": int(frames),
+        "fps": round(int(frames) / float(seconds), 1),
+        "peak_rss_mib": round(int(rss) / 1024, 1),
+        "points": int(points),
+    }
+
+
+def speed_rows(frames: int) -> list[dict[str, Any]]:
+    """Frames per second of the cylinder merge and TSDF on the same frames, two resolutions."""
+    rows = []
+    for width, height in ((848, 480), (1280, 720)):
+        ws = scan("part_a", "d415", width, height, frames)
+        result: dict[str, Any] = {"resolution": f"{width}x{height}", "frames": frames}
+        for method in ("cylinder", "tsdf", "tsdf_range"):
+            result[method] = child(ws, method)
+        result["cylinder_over_tsdf"] = round(result["cylinder"]["fps"] / result["tsdf"]["fps"], 2)
+        result["cylinder_over_tsdf_range"] = round(result["cylinder"]["fps"] / result["tsdf_range"]["fps"], 2)
+        rows.append(result)
+        print(json.dumps(result), file=sys.stderr)
+    return rows
+
+
+def memory_rows(frames: int) -> list[dict[str, Any]]:
+    """Peak RSS of the cylinder merge for 1x, 3x and 9x the frames of one scan."""
+    ws = scan("part_a", "d415", 848, 480, frames)
+    return [{"repeat": r, **child(ws, "cylinder", r)} for r in (1, 3, 9)]
+
+
+def loglog_svg(points: list[list[float]], path: Path) -> None:
+    """A small log-log plot of median error against n, with the 1/sqrt(n) slope for reference."""
+    from cellscan.reports.figures import loglog_svg as plot
+
+    plot(
+        points,
+        path,
+        "observations n per point",
+        "median |error| (mm)",
+        "merged error against n (part A, D415 noise)",
+    )
+
+
+def main() -> None:
+    """Run the benchmark and write the results file."""
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--frames", type=int, default=300)
+    parser.add_argument("--keep-accuracy", action="store_true", help="Reuse the accuracy rows of --out.")
+    args = parser.parse_args()
+    result: dict[str, Any] = {
+        "benchmark": "merge: accuracy, speed, memory, uncertainty honesty (cylinder merge vs Open3D TSDF)",
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}",
+        "voxel_m": 0.002,
+    }
+    if args.keep_accuracy and args.out.exists():
+        result["accuracy"] = json.loads(args.out.read_text())["accuracy"]
+    else:
+        result["accuracy"] = accuracy_rows(args.frames)
+    result["speed"] = speed_rows(args.frames)
+    result["memory"] = memory_rows(args.frames)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1) + "\n")
+    d415 = next(
+        r
+        for r in result["accuracy"]
+        if r["scene"] == "part_a" and r["noise"] == "d415" and r["method"] == "cylinder"
+    )
+    loglog_svg(d415["error_vs_n"], args.out.with_name("merge_error_vs_n.svg"))
+    print(json.dumps({k: v for k, v in result.items() if k != "accuracy"}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,195 @@
+"""The cylinder update rule on small hand-made scenes, the stage's artefacts, and its CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pyarrow.parquet as pq
+import pytest
+from click.testing import CliRunner
+
+from cellscan.pipeline.cli import cli
+from cellscan.recordings.kinematics import look_at
+from cellscan.recordings.sim.depth_camera import DepthNoiseModel, SimulatedDepthCamera
+from cellscan.recordings.sim.scan import d415_intrinsics
+from cellscan.recordings.synthetic import pose
+from cellscan.stages.merge import CylinderMerge, CylinderSettings, MergeSettings, merge
+from cellscan.stages.merge.ply import read_ply, write_ply
+from cellscan.stages.merge.source import PosedFrame
+
+CAMERA = d415_intrinsics(424, 240)
+DOWN = pose((0.0, 0.0, 0.35), (np.pi, 0.0, 0.0))  # optical z pointing down at the z = 0 plane
+FPS_NS = 33_333_333
+
+
+def plane_frames(
+    n: int, sigma: float, *, seed: int = 0, offset_m: float = 0.0, start: int = 0, jitter_m: float = 0.004
+) -> list[PosedFrame]:
+    """Frames of the z = 0 plane from 0.35 m with Gaussian depth noise (float metres, no quantisation).
+
+    The camera moves a few millimetres sideways between frames, as on a robot, so that the pixel rays
+    sample the surface at new places.
+    """
+    rng = np.random.default_rng(seed)
+    frames = []
+    for i in range(n):
+        view = DOWN.copy()
+        view[:2, 3] = rng.uniform(-jitter_m, jitter_m, 2)
+        depth = np.full((CAMERA.height, CAMERA.width), 0.35 - offset_m) + sigma * rng.standard_normal(
+            (CAMERA.height, CAMERA.width)
+        )
+        frames.append(PosedFrame(start + i, (start + i) * FPS_NS, depth.astype(np.float32), 1.0, view))
+    return frames
+
+
+def central(points: np.ndarray, half_width: float = 0.04) -> np.ndarray:
+    """Points seen near the optical axis (within ~7 degrees): the cylinder's lateral gate (r = 1 mm)
+    selects depth noise along oblique rays (a point moves by noise x tan(angle) sideways), so the
+    rule is exact only for views near the surface normal, which is what the planner gives it."""
+    return np.asarray(np.all(np.abs(points[:, :2]) < half_width, axis=1))
+
+
+def run(frames: list[PosedFrame], **settings: object) -> CylinderMerge:
+    merger = CylinderMerge(CAMERA, CylinderSettings(**settings))  # type: ignore[arg-type]
+    for frame in frames:
+        merger.add(frame)
+    return merger
+
+
+def test_noisy_plane_converges_to_the_plane() -> None:
+    sigma = 0.002
+    cloud = run(plane_frames(60, sigma), buffer_s=0.5, min_observations=5).finish()
+    assert len(cloud.points) > 1000
+    near = central(cloud.points)
+    z, n = cloud.points[near, 2], cloud.n[near]
+    # Each centroid is the mean of n points: its error is Gaussian with sigma / sqrt(n).
+    normalised = np.abs(z) * np.sqrt(n) / sigma
+    assert np.mean(normalised < 3) > 0.99
+    assert np.median(normalised) == pytest.approx(0.674, abs=0.1)  # the median of |N(0, 1)|
+    np.testing.assert_allclose(cloud.normals[near, 2], 1.0, atol=0.02)  # up, towards the camera
+    assert np.mean(cloud.normals[:, 2] > 0.95) > 0.97  # the rim of the seen area has fewer neighbours
+    # The observed spread estimates the camera's sigma, and the model follows eq. 14/15.
+    assert np.nanmedian(cloud.sigma) == pytest.approx(sigma, rel=0.15)
+    np.testing.assert_allclose(cloud.uncertainty, 0.68 * cloud.sigma / np.sqrt(cloud.n) + 0.0007)
+
+
+def test_error_falls_like_one_over_sqrt_n() -> None:
+    errors = {}
+    for frames in (8, 64):
+        cloud = run(plane_frames(frames, 0.003, seed=frames), buffer_s=0.2).finish()
+        near = central(cloud.points)
+        errors[frames] = float(np.sqrt(np.mean(cloud.points[near, 2] ** 2)))
+    assert errors[64] < errors[8] / 2  # sqrt(8) = 2.8 in theory
+
+
+@pytest.mark.parametrize(("offset_mm", "accepted"), [(9.0, True), (11.0, False)])
+def test_cylinder_gate_at_half_height(offset_mm: float, accepted: bool) -> None:
+    merger = run(
+        plane_frames(6, 0.0, jitter_m=0.0), buffer_s=0.1
+    )  # round 1: the plane initialises the voxels
+    merger.end_round()
+    before = merger.cloud()
+    # Round 2: every point 9 or 11 mm off the surface along the normal (h/2 = 10 mm).
+    for frame in plane_frames(3, 0.0, offset_m=offset_mm / 1000, start=100, jitter_m=0.0):
+        merger.add(frame)
+    merger.end_round()
+    after = merger.cloud()
+    same = np.intersect1d(before.keys[central(before.points, 0.02)], after.keys)
+    grew = after.n[np.isin(after.keys, same)] > before.n[np.isin(before.keys, same)]
+    assert len(same) > 100
+    assert (grew.mean() > 0.9) if accepted else not grew.any()
+
+
+def test_a_voxel_at_a_crease_stays_on_the_surfaces() -> None:
+    box = o3d.geometry.TriangleMesh.create_box(0.2, 0.2, 0.1)
+    box.translate((-0.1, -0.1, -0.1))  # top face z = 0, its edge at x = 0.1 under the camera's view
+    camera = SimulatedDepthCamera([box], CAMERA, DepthNoiseModel.preset("exact", depth_unit_m=0.0001), seed=0)
+    view = look_at(np.array([0.3, 0.0, 0.25]), np.array([0.1, 0.0, 0.0]))  # the edge, seen obliquely
+    frames = [PosedFrame(i, i * FPS_NS, camera.capture(view), 0.0001, view) for i in range(4)]
+    cloud = run(frames, max_range_m=0.6).finish()
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(box))
+    distance = scene.compute_distance(o3d.core.Tensor.from_numpy(cloud.points.astype(np.float32))).numpy()
+    near_edge = np.abs(cloud.points[:, 0] - 0.1) < 0.004
+    assert near_edge.sum() > 10
+    assert distance.max() < 0.0005  # no point bridges the crease
+
+
+def test_range_and_bounding_box_filter_first() -> None:
+    frames = plane_frames(3, 0.0)
+    assert run(frames, min_range_m=0.36).finish().points.shape == (0, 3)
+    cloud = run(frames, bbox_min=(-0.03, -0.03, -1.0), bbox_max=(0.03, 0.03, 1.0)).finish()
+    assert len(cloud.points) and np.all(np.abs(cloud.points[:, :2]) < 0.031)
+
+
+def test_memory_holds_one_round_of_frames() -> None:
+    merger = run(plane_frames(30, 0.001), buffer_s=0.2)
+    assert len(merger.buffer) <= 7  # 0.2 s at 30 fps
+    voxels = merger.n_voxels
+    for frame in plane_frames(60, 0.001, start=30, seed=1):
+        merger.add(frame)
+    assert len(merger.buffer) <= 7
+    assert merger.n_voxels < 1.1 * voxels  # the same surface adds (almost) no voxels: state is flat
+
+
+def test_deterministic_and_thread_count_independent() -> None:
+    frames = plane_frames(20, 0.002)
+    a = run(frames, buffer_s=0.3, threads=1).finish()
+    b = run(frames, buffer_s=0.3, threads=2).finish()
+    c = run(frames, buffer_s=0.3, threads=2).finish()
+    np.testing.assert_array_equal(b.points, c.points)
+    np.testing.assert_array_equal(a.keys, b.keys)
+    np.testing.assert_allclose(a.points, b.points, atol=1e-12)
+
+
+def test_ply_round_trip_and_open3d_reads_it(tmp_path: Path) -> None:
+    columns = {
+        "x": np.array([0.1, 0.2]),
+        "y": np.array([1.0, 2.0]),
+        "z": np.array([3.0, 4.0]),
+        "n": np.array([5, 6], np.int32),
+        "sigma": np.array([0.5, np.nan], np.float32),
+    }
+    write_ply(tmp_path / "c.ply", columns)
+    back = read_ply(tmp_path / "c.ply")
+    for name, col in columns.items():
+        np.testing.assert_array_equal(back[name], col)
+    pcd = o3d.io.read_point_cloud(tmp_path / "c.ply")
+    np.testing.assert_allclose(np.asarray(pcd.points), [[0.1, 1.0, 3.0], [0.2, 2.0, 4.0]])
+
+
+def test_stage_on_a_simulated_recording(tmp_path: Path) -> None:
+    from cellscan.pipeline.runner import run_stage
+    from cellscan.stages.ingest import IngestSettings
+
+    ws = tmp_path / "ws"
+    run_stage(
+        ws, "ingest", IngestSettings(), {"recording": Path(__file__).parent / "data" / "sim_part_a.mcap"}
+    )
+    summary = merge(ws / "ingest", MergeSettings(), tmp_path)
+    ply = read_ply(tmp_path / "cloud.ply")
+    voxels = pq.read_table(tmp_path / "voxels.parquet")
+    assert len(ply["x"]) == voxels.num_rows == summary.counts["points"] > 20
+    assert set(ply) == {"x", "y", "z", "nx", "ny", "nz", "n", "sigma", "uncertainty", "bound95"}
+    assert summary.counts["frames"] == 6
+
+
+def test_cli_merge_runs_skips_and_needs_ingest(tmp_path: Path) -> None:
+    ws = tmp_path / "ws"
+    result = CliRunner().invoke(cli, ["merge", "-o", str(ws)])
+    assert (
+        result.exit_code == 1
+        and "ws/ingest: no manifest.json; run `cellscan ingest` into this workspace first" in result.output
+    )
+    rec = Path(__file__).parent / "data" / "sim_part_a.mcap"
+    assert CliRunner().invoke(cli, ["ingest", str(rec), "-o", str(ws)]).exit_code == 0
+    first = CliRunner().invoke(cli, ["merge", "-o", str(ws), "--voxel", "0.003"])
+    assert first.exit_code == 0, first.output
+    assert "merge (cylinder): 6 frames ->" in first.output
+    assert json.loads((ws / "merge" / "manifest.json").read_text())["parameters"]["voxel_m"] == 0.003
+    assert "up to date" in CliRunner().invoke(cli, ["merge", "-o", str(ws), "--voxel", "0.003"]).output
+    bad = CliRunner().invoke(cli, ["merge", "-o", str(ws), "--bbox", "1,2,3"])
+    assert bad.exit_code == 1 and "--bbox: expected xmin,ymin,zmin,xmax,ymax,zmax" in bad.output
