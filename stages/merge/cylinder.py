@@ -97,6 +97,14 @@ def _table(capacity: int) -> tuple[np.ndarray, np.ndarray]:
     return np.full(capacity, k.EMPTY, np.int64), np.full(capacity, k.EMPTY, np.int64)
 
 
+def _rehashed(keys: np.ndarray, vals: np.ndarray, capacity: int) -> tuple[np.ndarray, np.ndarray]:
+    """The same key -> value pairs in a table of at least ``capacity`` slots."""
+    filled = keys != k.EMPTY
+    new_keys, new_vals = _table(1 << int(np.ceil(np.log2(capacity))))
+    k.insert_pairs(new_keys, new_vals, keys[filled], vals[filled])
+    return new_keys, new_vals
+
+
 def _grown(array: np.ndarray, rows: int, fill: float | bool | np.integer[Any] = 0) -> np.ndarray:
     out = np.full((rows, *array.shape[1:]), fill, dtype=array.dtype)
     out[: len(array)] = array
@@ -332,11 +340,7 @@ class CylinderMerge:
         if need > len(self.hood):
             self.hood = _grown(self.hood, max(need, 2 * len(self.hood)))
         if 2 * need > len(self.hkeys):
-            filled = self.hkeys != k.EMPTY
-            old_keys, old_rows = self.hkeys[filled], self.hvals[filled]
-            self.hkeys, self.hvals = _table(1 << int(np.ceil(np.log2(4 * need))))
-            for key, row in zip(old_keys.tolist(), old_rows.tolist(), strict=True):
-                k.insert(self.hkeys, self.hvals, np.int64(key), np.int64(row))
+            self.hkeys, self.hvals = _rehashed(self.hkeys, self.hvals, 4 * need)
         self.n_hood = int(
             k.add_coarse(
                 self.hkeys, self.hvals, self.hood, self.n_hood, keys, stats, self.s.voxel_m, self.factor
@@ -390,10 +394,7 @@ class CylinderMerge:
             self.acc = [_grown(acc, size) for acc in self.acc]
         filled = int(np.count_nonzero(self.vkeys != k.EMPTY))
         if 2 * (filled + rows - self.n_voxels) > len(self.vkeys):
-            claimed = self.vkeys[self.vvals == k.CLAIMED]
-            self.vkeys, self.vvals = _table(1 << int(np.ceil(np.log2(4 * (filled + rows)))))
-            k.insert_all(self.vkeys, self.vvals, self.keys[: self.n_voxels], 0)
-            k.claim_all(self.vkeys, self.vvals, claimed)
+            self.vkeys, self.vvals = _rehashed(self.vkeys, self.vvals, 4 * (filled + rows))
 
     def _reserve_links(self, links: int) -> None:
         if links > len(self.link_next):
@@ -401,12 +402,7 @@ class CylinderMerge:
             self.link_next = _grown(self.link_next, size, k.EMPTY)
             self.link_voxel = _grown(self.link_voxel, size, k.EMPTY)
         if 2 * links > len(self.akeys):
-            # Rehash the axis table: keys keep their list heads.
-            filled = self.akeys != k.EMPTY
-            keys, heads = self.akeys[filled], self.aheads[filled]
-            self.akeys, self.aheads = _table(1 << int(np.ceil(np.log2(4 * links))))
-            for key, head in zip(keys.tolist(), heads.tolist(), strict=True):
-                k.insert(self.akeys, self.aheads, np.int64(key), np.int64(head))
+            self.akeys, self.aheads = _rehashed(self.akeys, self.aheads, 4 * links)  # lists keep their heads
 
     # --- output ------------------------------------------------------------------------------
 

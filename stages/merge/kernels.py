@@ -299,6 +299,28 @@ def _shift_add(out: np.ndarray, st: np.ndarray, o0: float, o1: float, o2: float)
     out[12] += st[12]
 
 
+@nb.njit(cache=True, inline="always")
+def _axis_key(centroid: np.ndarray, normal: np.ndarray, i: int | np.int64, t: float, inv: float) -> np.int64:
+    """Key of the voxel at distance t along voxel i's axis."""
+    return pack(
+        int(np.floor((centroid[i, 0] + t * normal[i, 0]) * inv)),
+        int(np.floor((centroid[i, 1] + t * normal[i, 1]) * inv)),
+        int(np.floor((centroid[i, 2] + t * normal[i, 2]) * inv)),
+    )
+
+
+@nb.njit(cache=True, inline="always")
+def _off_axis2(
+    points: np.ndarray, j: int | np.int64, centroid: np.ndarray, normal: np.ndarray, i: int | np.int64
+) -> float:
+    """Squared distance of points[j] from voxel i's axis."""
+    d0 = points[j, 0] - centroid[i, 0]
+    d1 = points[j, 1] - centroid[i, 1]
+    d2 = points[j, 2] - centroid[i, 2]
+    s = d0 * normal[i, 0] + d1 * normal[i, 1] + d2 * normal[i, 2]
+    return float(d0 * d0 + d1 * d1 + d2 * d2 - s * s)
+
+
 @nb.njit(cache=True)
 def suppress_along_normals(
     first: int,
@@ -328,11 +350,7 @@ def suppress_along_normals(
         last = EMPTY
         for k in range(-steps, steps + 1):
             t = k * 0.5 * voxel
-            key = pack(
-                int(np.floor((centroid[i, 0] + t * normal[i, 0]) * inv)),
-                int(np.floor((centroid[i, 1] + t * normal[i, 1]) * inv)),
-                int(np.floor((centroid[i, 2] + t * normal[i, 2]) * inv)),
-            )
+            key = _axis_key(centroid, normal, i, t, inv)
             if key == last:
                 continue
             last = key
@@ -341,11 +359,7 @@ def suppress_along_normals(
                 continue
             if j >= first and (strength[j] < strength[i] or (strength[j] == strength[i] and j > i)):
                 continue
-            d0 = centroid[j, 0] - centroid[i, 0]
-            d1 = centroid[j, 1] - centroid[i, 1]
-            d2 = centroid[j, 2] - centroid[i, 2]
-            s = d0 * normal[i, 0] + d1 * normal[i, 1] + d2 * normal[i, 2]
-            if d0 * d0 + d1 * d1 + d2 * d2 - s * s < voxel * voxel:
+            if _off_axis2(centroid, j, centroid, normal, i) < voxel * voxel:
                 active[i] = False
                 suppressed += 1
                 break
@@ -374,22 +388,14 @@ def on_existing_axis(
         last = EMPTY
         for k in range(-steps, steps + 1):
             t = k * 0.5 * voxel
-            key = pack(
-                int(np.floor((centroid[i, 0] + t * normal[i, 0]) * inv)),
-                int(np.floor((centroid[i, 1] + t * normal[i, 1]) * inv)),
-                int(np.floor((centroid[i, 2] + t * normal[i, 2]) * inv)),
-            )
+            key = _axis_key(centroid, normal, i, t, inv)
             if key == last:
                 continue
             last = key
             j = lookup(voxel_keys, voxel_vals, key)
             if j < 0 or not active[j]:
                 continue
-            d0 = voxel_centroid[j, 0] - centroid[i, 0]
-            d1 = voxel_centroid[j, 1] - centroid[i, 1]
-            d2 = voxel_centroid[j, 2] - centroid[i, 2]
-            s = d0 * normal[i, 0] + d1 * normal[i, 1] + d2 * normal[i, 2]
-            if d0 * d0 + d1 * d1 + d2 * d2 - s * s < voxel * voxel:
+            if _off_axis2(voxel_centroid, j, centroid, normal, i) < voxel * voxel:
                 out[i] = True
                 break
     return out
@@ -426,11 +432,7 @@ def axis_entries(
         last = EMPTY
         for k in range(-steps, steps + 1):
             t = k * 0.5 * voxel
-            key = pack(
-                int(np.floor((centroid[i, 0] + t * normal[i, 0]) * inv)),
-                int(np.floor((centroid[i, 1] + t * normal[i, 1]) * inv)),
-                int(np.floor((centroid[i, 2] + t * normal[i, 2]) * inv)),
-            )
+            key = _axis_key(centroid, normal, i, t, inv)
             if key != last:
                 keys[n] = key
                 owners[n] = i
@@ -464,6 +466,13 @@ def link_axis(
             axis_heads[s] = slot
         else:
             link_next[slot] = EMPTY
+
+
+@nb.njit(cache=True)
+def insert_pairs(table_keys: np.ndarray, table_vals: np.ndarray, keys: np.ndarray, vals: np.ndarray) -> None:
+    """Insert keys[i] -> vals[i]."""
+    for i in range(keys.shape[0]):
+        insert(table_keys, table_vals, keys[i], vals[i])
 
 
 @nb.njit(cache=True)
