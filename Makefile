@@ -10,7 +10,7 @@ CONFIG_ARG := $(if $(CONFIG),--config $(CONFIG),)
 DEMO_WS ?= demo-ws
 MYPY_SHIM := .mypy_shim
 
-.PHONY: setup test test-fast lint format ingest inspect capture merge scans scenes demo bench golden clean
+.PHONY: setup test test-fast lint format ingest inspect capture merge report scans scenes demo bench golden clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -56,6 +56,12 @@ inspect: setup
 ## merge: make merge WS=ws [ARGS="--method tsdf --force"]
 merge: setup
 	$(BIN)/cellscan merge -o $(WS) $(ARGS)
+
+## report: make report WS=ws REF=part.stl [ARGS="--part-pose 1.1,0,0,0,0,0 --best-fit"]
+REF ?=
+report: setup
+	@test -n "$(REF)" || (echo "usage: make report WS=ws REF=<reference mesh or cloud> [ARGS=...]" >&2; exit 2)
+	$(BIN)/cellscan report -o $(WS) --reference $(REF) $(ARGS)
 
 ## capture: make capture OUT=scan [SCENE=part_a] [ARGS="--resolution 1280x720 --format ros1"]
 OUT ?=

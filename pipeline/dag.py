@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-from cellscan.stages import ingest, merge
+from cellscan.stages import ingest, merge, report
 
 
 class StageResult(Protocol):
@@ -81,6 +81,10 @@ def _merge_follow(c: StageCall) -> StageResult:
     return merge.merge_follow(c.sources["recording"], c.settings, c.out_dir)
 
 
+def _report(c: StageCall) -> StageResult:
+    return report.report(c.ws, c.sources["reference"], c.settings, c.out_dir)
+
+
 STAGES: dict[str, Stage] = {
     "ingest": Stage(
         name="ingest",
@@ -106,5 +110,13 @@ STAGES: dict[str, Stage] = {
         outputs=merge.OUTPUTS,
         call=_merge_follow,
         folder="merge",
+    ),
+    "report": Stage(
+        name="report",
+        summary="deviation of the merged cloud from the reference",
+        sources=("reference",),
+        upstream=("merge",),
+        outputs=report.OUTPUTS,
+        call=_report,
     ),
 }

@@ -11,6 +11,8 @@ from cellscan.pipeline.cli.demo import demo
 from cellscan.pipeline.cli.ingest import ingest
 from cellscan.pipeline.cli.inspect import inspect
 from cellscan.pipeline.cli.merge import merge_command
+from cellscan.pipeline.cli.report import report_command
+from cellscan.pipeline.cli.run import run_command
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -29,6 +31,8 @@ def cli(verbose: int, quiet: bool) -> None:
       cellscan inspect RECORDING        what is in a recording, and what ingest would use
       cellscan ingest RECORDING -o WS   frames, camera, joints and poses into WS/ingest/
       cellscan merge -o WS              merge the frames into WS/merge/cloud.ply with uncertainty
+      cellscan report -o WS --reference PART.stl   deviation against the reference
+      cellscan run RECORDING -o WS --reference PART.stl   ingest, merge and report
       cellscan capture -o REC           record a scan (simulated cell, replay, or RealSense + ABB)
       cellscan demo -o WS               simulate a scan and run every stage on it
     """
@@ -42,6 +46,8 @@ cli.add_command(ingest)
 cli.add_command(demo)
 cli.add_command(capture_command)
 cli.add_command(merge_command)
+cli.add_command(report_command)
+cli.add_command(run_command)
 
 
 def main() -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Literal, get_args
 
@@ -56,4 +57,11 @@ def demo(ws: Path, scene: str, frames: int, resolution: str, noise: Preset, seed
         "lie off the "
         f"true surface by mean {m['mean'] * 1e3:.3f} mm, rms {m['rms'] * 1e3:.3f} mm, p95 "
         f"{m['p95'] * 1e3:.3f} mm, max {m['max'] * 1e3:.3f} mm -> {ws / 'merge' / 'cloud.ply'}"
+    )
+    summary = json.loads((ws / "report" / "summary.json").read_text())
+    echo(
+        f"report:    against {scene} ({'PASS' if summary['pass'] else 'FAIL'} "
+        f"at ±{summary['tolerance_mm']:.1f} mm): "
+        f"mean {summary['mean_mm']:+.3f} mm, p95 {summary['p95_mm']:.3f} mm over {summary['points']} points "
+        f"({summary['no_data']} no data: the table) -> {ws / 'report' / 'summary.json'}"
     )

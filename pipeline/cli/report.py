@@ -1,0 +1,107 @@
+"""``cellscan report``: WS/merge/cloud.ply against the reference, into WS/report/."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import click
+import numpy as np
+
+from cellscan.pipeline.cli.options import (
+    config_option,
+    echo,
+    force_option,
+    library_errors,
+    warn,
+    workspace_option,
+)
+from cellscan.pipeline.config import load_config, parse_transform, transform_from_table
+from cellscan.pipeline.runner import StageRun, run_stage
+from cellscan.stages.report import ReportSettings
+
+reference_option = click.option(
+    "--reference",
+    required=True,
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="CAD mesh (STL, OBJ, PLY with faces) or reference scan (PLY cloud, normals optional).",
+)
+
+
+def report_settings(config: Path | None, opts: dict[str, Any]) -> ReportSettings:
+    """Report settings from the cell configuration and the command line (the command line wins)."""
+    part = load_config(config).part
+    pose = tuple(np.eye(4).ravel().tolist())
+    if "base_T_part" in part:
+        pose = transform_from_table(part["base_T_part"], f"{config}: part.base_T_part")
+    if opts.get("part_pose"):
+        pose = parse_transform(opts["part_pose"], "--part-pose")
+    return ReportSettings(
+        base_T_part=pose,
+        tolerance_m=opts["tolerance"] / 1e3,
+        max_distance_m=opts["max_distance"] / 1e3,
+        best_fit=opts["best_fit"],
+    )
+
+
+def show(run: StageRun, ws: Path) -> None:
+    """Print the report's headline."""
+    summary = json.loads((ws / "report" / "summary.json").read_text())
+    for warning in run.manifest.get("warnings", []):
+        warn(warning)
+    verdict = "PASS" if summary["pass"] else "FAIL"
+    echo(
+        f"report: {verdict} at ±{summary['tolerance_mm']:.3f} mm "
+        f"({summary['within_tolerance'] * 100:.1f} % within); "
+        f"mean {summary['mean_mm']:+.3f} mm, RMS {summary['rms_mm']:.3f} mm, p95 {summary['p95_mm']:.3f} mm, "
+        f"max {summary['max_mm']:.3f} mm over {summary['points']} points ({summary['no_data']} no data), "
+        f"coverage {summary['coverage'] * 100:.1f} % -> {ws / 'report'}"
+    )
+    if "best_fit" in summary:
+        fit = summary["best_fit"]
+        echo(
+            f"best fit: mean {fit['mean_mm']:+.3f} mm, RMS {fit['rms_mm']:.3f} mm, max {fit['max_mm']:.3f} mm"
+        )
+
+
+report_options = [
+    click.option("--part-pose", help="base_T_part: 'x,y,z,roll,pitch,yaw' or 'x,y,z,qx,qy,qz,qw' (m, rad)."),
+    click.option("--tolerance", type=float, default=0.5, show_default=True, help="Tolerance band, ± mm."),
+    click.option(
+        "--max-distance",
+        type=float,
+        default=5.0,
+        show_default=True,
+        help="Points farther from the reference (mm) are no data.",
+    ),
+    click.option("--best-fit", is_flag=True, help="Also report the error after best-fit (ICP) alignment."),
+]
+
+
+def with_report_options(func: Any) -> Any:
+    """Add the report options to a command."""
+    for option in reversed(report_options):
+        func = option(func)
+    return func
+
+
+@click.command("report")
+@workspace_option
+@reference_option
+@config_option
+@with_report_options
+@force_option
+@library_errors
+def report_command(ws: Path, reference: Path, config: Path | None, force: bool, **opts: Any) -> None:
+    """Compare WS/merge/cloud.ply with the reference: WS/report/deviation.{parquet,ply}, summary.json.
+
+    Deviation is point-to-triangle for a mesh (signed), and to a local least-squares plane of the 6
+    nearest reference points for a reference cloud. Points beyond --max-distance are no data.
+
+    \b
+    Example:
+      cellscan report -o ws --reference part_a.stl --part-pose 1.1,0,0,0,0,0 --tolerance 0.5
+    """
+    run = run_stage(ws, "report", report_settings(config, opts), {"reference": reference}, force=force)
+    show(run, ws)

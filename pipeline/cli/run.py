@@ -1,0 +1,50 @@
+"""``cellscan run``: a recording to a report, every stage with its defaults."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import click
+
+from cellscan.pipeline.cli.ingest import report as report_ingest
+from cellscan.pipeline.cli.ingest import settings_from
+from cellscan.pipeline.cli.options import (
+    config_option,
+    echo,
+    force_option,
+    library_errors,
+    recording_argument,
+    workspace_option,
+)
+from cellscan.pipeline.cli.report import reference_option, report_settings, show, with_report_options
+from cellscan.pipeline.config import load_config
+from cellscan.pipeline.runner import run_stage
+from cellscan.stages.merge import MergeSettings
+
+
+@click.command("run")
+@recording_argument
+@workspace_option
+@reference_option
+@config_option
+@with_report_options
+@force_option
+@library_errors
+def run_command(
+    recording: Path, ws: Path, reference: Path, config: Path | None, force: bool, **opts: Any
+) -> None:
+    """Run ingest, merge and report on RECORDING into WS (stages that are up to date are skipped).
+
+    \b
+    Example:
+      cellscan run scan_a -o ws --reference part_a.stl --part-pose 1.1,0,0,0,0,0
+    """
+    ingested = run_stage(
+        ws, "ingest", settings_from(load_config(config)), {"recording": recording}, force=force
+    )
+    report_ingest(ingested, ws)
+    merged = run_stage(ws, "merge", MergeSettings(), {}, force=force)
+    echo(f"merge: {merged.manifest['counts']['points']} points -> {ws / 'merge' / 'cloud.ply'}")
+    reported = run_stage(ws, "report", report_settings(config, opts), {"reference": reference}, force=force)
+    show(reported, ws)

@@ -1,0 +1,180 @@
+"""The report stage: ``WS/merge/cloud.ply`` against the reference, into deviation artefacts.
+
+Writes ``deviation.parquet`` (per point: position, deviation, whether signed, n and the predicted
+uncertainty), ``deviation.ply`` (coloured by deviation) and ``summary.json`` (the statistics, the
+pass/fail verdict, coverage, the inputs and the stage timings).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from cellscan.stages.merge.ply import read_ply, write_ply
+from cellscan.stages.report.deviation import (
+    ReportError,
+    best_fit,
+    colours,
+    deviations,
+    load_reference,
+    reference_coverage,
+    statistics,
+)
+
+OUTPUTS = ("deviation.parquet", "deviation.ply", "summary.json")
+
+
+@dataclass(frozen=True)
+class ReportSettings:
+    """Parameters of the report.
+
+    Attributes:
+        base_T_part: Where the reference sits in the robot base frame (row-major 4x4).
+        tolerance_m: Acceptance band, +- metres.
+        pass_share: The part passes when at least this share of its points is within tolerance.
+        max_distance_m: Points farther from the reference are "no data": counted, not averaged in.
+        best_fit: Also align the cloud to the reference (ICP) and report the error after best fit.
+    """
+
+    base_T_part: tuple[float, ...] = tuple(np.eye(4).ravel().tolist())
+    tolerance_m: float = 0.0005
+    pass_share: float = 0.99
+    max_distance_m: float = 0.005
+    best_fit: bool = False
+
+    def to_params(self) -> dict[str, Any]:
+        """JSON-ready parameters for the manifest."""
+        return {**asdict(self), "base_T_part": list(self.base_T_part)}
+
+
+@dataclass
+class ReportSummary:
+    """What the report found."""
+
+    counts: dict[str, Any] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+
+def _verdict(stats: dict[str, float], settings: ReportSettings) -> dict[str, Any]:
+    return {**stats, "pass": bool(stats["within_tolerance"] >= settings.pass_share)}
+
+
+def _timings(ws: Path) -> dict[str, float]:
+    timings = {}
+    for stage in ("ingest", "merge"):
+        manifest = ws / stage / "manifest.json"
+        if manifest.is_file():
+            timings[stage] = float(json.loads(manifest.read_text()).get("seconds", 0.0))
+    return timings
+
+
+def report(ws: Path, reference_path: Path, settings: ReportSettings, out_dir: Path) -> ReportSummary:
+    """Compare ``WS/merge/cloud.ply`` with the reference and write the report artefacts.
+
+    Raises:
+        ReportError: No cloud, a bad reference, or no point within ``max_distance_m``.
+    """
+    cloud_path = ws / "merge" / "cloud.ply"
+    if not cloud_path.is_file():
+        raise ReportError(f"{cloud_path}: missing; run `cellscan merge` into this workspace first")
+    cloud = read_ply(cloud_path)
+    points = np.column_stack([cloud["x"], cloud["y"], cloud["z"]])
+    reference = load_reference(
+        reference_path, np.asarray(settings.base_T_part, dtype=np.float64).reshape(4, 4)
+    )
+    deviation, signed = deviations(points, reference)
+    kept = np.abs(deviation) <= settings.max_distance_m
+    if not kept.any():
+        raise ReportError(
+            f"{reference_path}: no point of {cloud_path} lies within "
+            f"{settings.max_distance_m * 1e3:.1f} mm of the "
+            "reference; check the part pose"
+        )
+    summary: dict[str, Any] = {
+        "points": int(kept.sum()),
+        "no_data": int((~kept).sum()),
+        "frames": int(json.loads((ws / "merge" / "manifest.json").read_text())["counts"].get("frames", 0)),
+        **_verdict(statistics(deviation[kept], settings.tolerance_m), settings),
+        "coverage": reference_coverage(points[kept], reference),
+        "signed": signed,
+        "reference": {"path": str(reference_path), "kind": reference.kind},
+        "tolerance_mm": settings.tolerance_m * 1e3,
+        "max_distance_mm": settings.max_distance_m * 1e3,
+        "timings_s": _timings(ws),
+    }
+    if settings.best_fit:
+        summary["best_fit"] = _best_fit(points[kept], reference, settings)
+    _write(out_dir, points, cloud, deviation, kept, signed, settings)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
+    result = ReportSummary(counts={k: v for k, v in summary.items() if not isinstance(v, dict)})
+    if summary["no_data"]:
+        result.warnings.append(
+            f"{summary['no_data']} points lie more than {settings.max_distance_m * 1e3:.1f} mm "
+            "from the reference: "
+            "counted as no data, not averaged in"
+        )
+    return result
+
+
+def _best_fit(points: np.ndarray, reference: Any, settings: ReportSettings) -> dict[str, Any]:
+    transform = best_fit(points, reference, settings.max_distance_m)
+    moved = points @ transform[:3, :3].T + transform[:3, 3]
+    after, _ = deviations(moved, reference)
+    after = after[np.abs(after) <= settings.max_distance_m]
+    return {
+        "transform": transform.ravel().tolist(),
+        **_verdict(statistics(after, settings.tolerance_m), settings),
+    }
+
+
+def _write(
+    out_dir: Path,
+    points: np.ndarray,
+    cloud: dict[str, np.ndarray],
+    deviation: np.ndarray,
+    kept: np.ndarray,
+    signed: bool,
+    settings: ReportSettings,
+) -> None:
+    n = cloud.get("n", np.zeros(len(points), np.int32))
+    uncertainty = cloud.get("uncertainty", np.full(len(points), np.nan, np.float32))
+    table = pa.table(
+        {
+            "x": points[:, 0],
+            "y": points[:, 1],
+            "z": points[:, 2],
+            "deviation_m": deviation,
+            "signed": pa.array(np.full(len(points), signed)),
+            "no_data": pa.array(~kept),
+            "n": n,
+            "uncertainty_m": uncertainty.astype(np.float64),
+        }
+    )
+    tmp = out_dir / ".deviation.parquet.tmp"
+    pq.write_table(table, tmp, compression="zstd")
+    tmp.replace(out_dir / "deviation.parquet")
+    rgb = colours(np.where(kept, deviation, 0.0), 2 * settings.tolerance_m)
+    rgb[~kept] = 128  # no data: grey
+    write_ply(
+        out_dir / "deviation.ply",
+        {
+            "x": points[:, 0],
+            "y": points[:, 1],
+            "z": points[:, 2],
+            "red": rgb[:, 0],
+            "green": rgb[:, 1],
+            "blue": rgb[:, 2],
+            "deviation": deviation.astype(np.float32),
+        },
+        [
+            f"deviation colour map: blue -{2 * settings.tolerance_m * 1e3:.3f} mm .. white 0 .. red "
+            f"+{2 * settings.tolerance_m * 1e3:.3f} mm, grey no data"
+        ],
+    )
