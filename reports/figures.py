@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import numpy as np
+
 WIDTH, HEIGHT, MARGIN = 560, 380, 60
 
 
@@ -73,3 +75,119 @@ def loglog_svg(points: list[list[float]], path: Path, xlabel: str, ylabel: str, 
     )
     parts.append("</svg>")
     path.write_text("\n".join(parts) + "\n")
+
+
+def _rgb(c: np.ndarray) -> str:
+    return f"rgb({int(c[0])},{int(c[1])},{int(c[2])})"
+
+
+def colour_bar_svg(lo: float, hi: float, label: str, width: int = 360) -> str:
+    """A horizontal blue-white-red colour bar from ``lo`` to ``hi`` with its label (unit included)."""
+    stops = "".join(
+        f'<stop offset="{o}" stop-color="{c}"/>'
+        for o, c in (("0", "rgb(33,102,172)"), ("0.5", "white"), ("1", "rgb(178,24,43)"))
+    )
+    return (
+        f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="46" font-family="sans-serif" font-size="11">'
+        f'<defs><linearGradient id="cb">{stops}</linearGradient></defs>'
+        f'<rect x="10" y="4" width="{width - 20}" height="14" fill="url(#cb)" stroke="#888"/>'
+        f'<text x="10" y="31">{lo:+.3f}</text><text x="{width / 2}" y="31" text-anchor="middle">0</text>'
+        f'<text x="{width - 10}" y="31" text-anchor="end">{hi:+.3f}</text>'
+        f'<text x="{width / 2}" y="44" text-anchor="middle">{label}</text></svg>'
+    )
+
+
+def histogram_svg(values: np.ndarray, tolerance: float, label: str, bins: int = 60) -> str:
+    """Histogram of values with the tolerance band shaded."""
+    w, h, m = 460, 260, 44
+    span = max(float(np.percentile(np.abs(values), 99.5)) if len(values) else 1.0, 1.5 * tolerance)
+    counts, edges = np.histogram(np.clip(values, -span, span), bins=bins, range=(-span, span))
+    top = max(int(counts.max()), 1)
+
+    def sx(v: float) -> float:
+        return m + (w - 2 * m) * (v + span) / (2 * span)
+
+    bars = "".join(
+        f'<rect x="{sx(edges[i]):.1f}" y="{h - m - (h - 2 * m) * c / top:.1f}" width="{max(sx(edges[i + 1]) - sx(edges[i]) - 0.5, 0.5):.1f}" '
+        f'height="{(h - 2 * m) * c / top:.1f}" fill="#3b6ea5"/>'
+        for i, c in enumerate(counts)
+    )
+    band = f'<rect x="{sx(-tolerance):.1f}" y="{m}" width="{sx(tolerance) - sx(-tolerance):.1f}" height="{h - 2 * m}" fill="#1b7f3b" opacity="0.15"/>'
+    ticks = "".join(
+        f'<text x="{sx(t):.1f}" y="{h - m + 16}" text-anchor="middle">{t:+.2f}</text>'
+        for t in np.linspace(-span, span, 5)
+    )
+    return (
+        f'<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" font-family="sans-serif" font-size="11">'
+        f"{band}{bars}{ticks}"
+        f'<line x1="{m}" y1="{h - m}" x2="{w - m}" y2="{h - m}" stroke="#444"/>'
+        f'<text x="{w / 2}" y="{h - 8}" text-anchor="middle">{label}</text>'
+        f'<text x="{m}" y="{m - 8}">points (max bin {top})</text></svg>'
+    )
+
+
+def scatter_svg(x: np.ndarray, y: np.ndarray, xlabel: str, ylabel: str, title: str) -> str:
+    """A linear scatter plot with the y = x line (for predicted against actual)."""
+    w, h, m = 460, 300, 50
+    if not len(x):
+        return "<p>no data</p>"
+    finite = np.isfinite(x) & np.isfinite(y)
+    x, y = x[finite], y[finite]
+    top = float(max(np.percentile(x, 99.5), np.percentile(y, 99.5), 1e-6))
+
+    def sx(v: float) -> float:
+        return m + (w - 2 * m) * min(v, top) / top
+
+    def sy(v: float) -> float:
+        return h - m - (h - 2 * m) * min(v, top) / top
+
+    dots = "".join(
+        f'<circle cx="{sx(a):.1f}" cy="{sy(b):.1f}" r="1.5" fill="#3b6ea5" opacity="0.5"/>'
+        for a, b in zip(x, y, strict=True)
+    )
+    return (
+        f'<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" font-family="sans-serif" font-size="11">'
+        f'<text x="{w / 2}" y="16" text-anchor="middle" font-size="13">{title}</text>'
+        f'<rect x="{m}" y="{m}" width="{w - 2 * m}" height="{h - 2 * m}" fill="none" stroke="#444"/>{dots}'
+        f'<line x1="{sx(0)}" y1="{sy(0)}" x2="{sx(top)}" y2="{sy(top)}" stroke="#c33" stroke-dasharray="5,4"/>'
+        f'<text x="{m}" y="{h - m + 14}">0</text><text x="{w - m}" y="{h - m + 14}" text-anchor="end">{top:.3f}</text>'
+        f'<text x="{w / 2}" y="{h - 10}" text-anchor="middle">{xlabel}</text>'
+        f'<text x="14" y="{h / 2}" transform="rotate(-90 14 {h / 2})" text-anchor="middle">{ylabel}</text>'
+        f'<text x="{w - m}" y="{m - 6}" text-anchor="end" fill="#c33">dashed: actual = predicted</text></svg>'
+    )
+
+
+def views_svg(points: np.ndarray, rgb: np.ndarray, limit: int = 6000) -> str:
+    """Top, front and side projections of the coloured points (robot base axes, mm scale bar)."""
+    if not len(points):
+        return "<p>no data</p>"
+    pick = np.random.default_rng(2).choice(len(points), size=min(limit, len(points)), replace=False)
+    p, c = points[pick], rgb[pick]
+    panels = []
+    for name, (a, b) in (
+        ("top (x right, y up)", (0, 1)),
+        ("front (x right, z up)", (0, 2)),
+        ("side (y right, z up)", (1, 2)),
+    ):
+        u, v = p[:, a], p[:, b]
+        size = max(float(u.max() - u.min()), float(v.max() - v.min()), 1e-6)
+        s, w = 260, 280
+
+        def px(val: np.ndarray, lo: float, size: float = size, s: int = s) -> np.ndarray:
+            return 10 + (val - lo) / size * s
+
+        order = np.argsort(p[:, 3 - a - b])  # draw far points first
+        dots = "".join(
+            f'<rect x="{x:.1f}" y="{w - y:.1f}" width="2" height="2" fill="{_rgb(col)}"/>'
+            for x, y, col in zip(
+                px(u[order], float(u.min())), px(v[order], float(v.min())), c[order], strict=True
+            )
+        )
+        bar = 10.0 ** math.floor(math.log10(size * 1e3 / 2))  # a round scale bar in mm
+        panels.append(
+            f'<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{w + 30}" font-family="sans-serif" font-size="11">'
+            f'<rect width="{w}" height="{w}" fill="#20242a"/>{dots}'
+            f'<line x1="10" y1="{w + 12}" x2="{10 + bar / 1e3 / size * s:.1f}" y2="{w + 12}" stroke="#222" stroke-width="3"/>'
+            f'<text x="14" y="{w + 26}">{bar:g} mm — {name}</text></svg>'
+        )
+    return "".join(panels)

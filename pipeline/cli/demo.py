@@ -63,5 +63,6 @@ def demo(ws: Path, scene: str, frames: int, resolution: str, noise: Preset, seed
         f"report:    against {scene} ({'PASS' if summary['pass'] else 'FAIL'} "
         f"at ±{summary['tolerance_mm']:.1f} mm): "
         f"mean {summary['mean_mm']:+.3f} mm, p95 {summary['p95_mm']:.3f} mm over {summary['points']} points "
-        f"({summary['no_data']} no data: the table) -> {ws / 'report' / 'summary.json'}"
+        f"({summary['no_data']} no data: the table)"
     )
+    echo(f"open:      {(ws / 'report' / 'report.html').resolve()}")

@@ -63,13 +63,17 @@ def deviations(points: np.ndarray, reference: Reference) -> tuple[np.ndarray, bo
     """Deviation of each point from the reference (m) and whether it is signed.
 
     Mesh: signed point-to-triangle distance (positive on the side the normals face). Cloud: distance
-    to the least-squares plane of the 6 nearest reference points, signed when the reference has
-    normals, unsigned otherwise.
+    to the least-squares plane of the 6 reference points around the nearest one (CloudCompare's C2C
+    least-squares local model), signed when the reference has normals, unsigned otherwise.
     """
     if reference.mesh is not None:
         return signed_distances(points, reference.mesh), True
+    # As CloudCompare's C2C least-squares local model: the plane through the 6 reference points around
+    # the nearest reference point (its k nearest, itself included).
     k = min(LOCAL_FIT_NEIGHBOURS, len(reference.points))
-    _, index = cKDTree(reference.points).query(points, k=k)
+    tree = cKDTree(reference.points)
+    _, nearest = tree.query(points, k=1)
+    _, index = tree.query(reference.points[nearest], k=k)
     index = index.reshape(len(points), k)
     neighbours = reference.points[index]
     centre = neighbours.mean(axis=1)

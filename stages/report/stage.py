@@ -16,6 +16,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from cellscan.reports.html import render_report
 from cellscan.stages.merge.ply import read_ply, write_ply
 from cellscan.stages.report.deviation import (
     ReportError,
@@ -27,7 +28,7 @@ from cellscan.stages.report.deviation import (
     statistics,
 )
 
-OUTPUTS = ("deviation.parquet", "deviation.ply", "summary.json")
+OUTPUTS = ("deviation.parquet", "deviation.ply", "summary.json", "report.html")
 
 
 @dataclass(frozen=True)
@@ -111,8 +112,21 @@ def report(ws: Path, reference_path: Path, settings: ReportSettings, out_dir: Pa
     }
     if settings.best_fit:
         summary["best_fit"] = _best_fit(points[kept], reference, settings)
-    _write(out_dir, points, cloud, deviation, kept, signed, settings)
+    summary["pass_share"] = settings.pass_share
+    rgb = _write(out_dir, points, cloud, deviation, kept, signed, settings)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
+    nan = np.full(len(points), np.nan)
+    render_report(
+        out_dir / "report.html",
+        summary,
+        points,
+        deviation,
+        kept,
+        rgb,
+        cloud.get("uncertainty", nan).astype(np.float64),
+        cloud.get("bound95", nan).astype(np.float64),
+        _inputs(ws),
+    )
     result = ReportSummary(counts={k: v for k, v in summary.items() if not isinstance(v, dict)})
     if summary["no_data"]:
         result.warnings.append(
@@ -121,6 +135,28 @@ def report(ws: Path, reference_path: Path, settings: ReportSettings, out_dir: Pa
             "counted as no data, not averaged in"
         )
     return result
+
+
+def _inputs(ws: Path) -> dict[str, Any]:
+    """What the report was made from: recording, calibration, cell settings, stage timings."""
+    out: dict[str, Any] = {}
+    for stage in ("ingest", "merge"):
+        path = ws / stage / "manifest.json"
+        if not path.is_file():
+            continue
+        manifest = json.loads(path.read_text())
+        if stage == "ingest":
+            recording = manifest["inputs"].get("recording", {})
+            out["recording"] = f"{recording.get('path')} (sha256 {str(recording.get('sha256'))[:16]}…)"
+            out["calibration (hand-eye)"] = str(manifest["counts"].get("hand_eye_source"))
+            out["robot model"] = str(manifest["counts"].get("robot_model"))
+        out[f"{stage} settings"] = manifest["parameters"]
+        out[f"{stage} time"] = f"{manifest.get('seconds', 0):.2f} s ({manifest.get('finished', '')})"
+    poses = ws / "ingest" / "poses.parquet"
+    if poses.is_file():
+        meta = pq.read_schema(poses).metadata or {}
+        out["flange_T_camera"] = meta.get(b"flange_T_camera", b"null").decode()
+    return out
 
 
 def _best_fit(points: np.ndarray, reference: Any, settings: ReportSettings) -> dict[str, Any]:
@@ -142,7 +178,7 @@ def _write(
     kept: np.ndarray,
     signed: bool,
     settings: ReportSettings,
-) -> None:
+) -> np.ndarray:
     n = cloud.get("n", np.zeros(len(points), np.int32))
     uncertainty = cloud.get("uncertainty", np.full(len(points), np.nan, np.float32))
     table = pa.table(
@@ -178,3 +214,4 @@ def _write(
             f"+{2 * settings.tolerance_m * 1e3:.3f} mm, grey no data"
         ],
     )
+    return rgb
