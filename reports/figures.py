@@ -129,10 +129,10 @@ def histogram_svg(values: np.ndarray, tolerance: float, label: str, bins: int = 
 def scatter_svg(x: np.ndarray, y: np.ndarray, xlabel: str, ylabel: str, title: str) -> str:
     """A linear scatter plot with the y = x line (for predicted against actual)."""
     w, h, m = 460, 300, 50
-    if not len(x):
-        return "<p>no data</p>"
     finite = np.isfinite(x) & np.isfinite(y)
     x, y = x[finite], y[finite]
+    if not len(x):
+        return "<p>No predicted uncertainty: this merge method does not estimate one.</p>"
     top = float(max(np.percentile(x, 99.5), np.percentile(y, 99.5), 1e-6))
 
     def sx(v: float) -> float:

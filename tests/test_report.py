@@ -138,3 +138,29 @@ def test_report_needs_a_merge(tmp_path: Path) -> None:
         result.exit_code == 1
         and "ws/merge: no manifest.json; run `cellscan merge` into this workspace first" in result.output
     )
+
+
+@pytest.mark.slow
+def test_compare_sets_methods_side_by_side(tmp_path: Path) -> None:
+    pose = ",".join(str(v) for v in (*scripted.DEFAULT_BASE_T_PART[:3, 3], 0, 0, 0))
+    reference = str(scene_path("part_a"))
+    workspaces = []
+    for method in ("cylinder", "tsdf"):
+        ws = tmp_path / method
+        assert (
+            CliRunner().invoke(cli, ["ingest", str(DATA / "sim_part_a.mcap"), "-o", str(ws)]).exit_code == 0
+        )
+        assert CliRunner().invoke(cli, ["merge", "-o", str(ws), "--method", method]).exit_code == 0
+        # A baseline has no predicted uncertainty: its report must still be written.
+        result = CliRunner().invoke(
+            cli, ["report", "-o", str(ws), "--reference", reference, "--part-pose", pose]
+        )
+        assert result.exit_code == 0, result.output
+        workspaces += ["--compare", str(ws)]
+    result = CliRunner().invoke(cli, ["report", "-o", str(tmp_path / "cmp"), *workspaces])
+    assert result.exit_code == 0, result.output
+    page = (tmp_path / "cmp" / "compare.html").read_text()
+    assert "the paper's Table 2" in page and "<th>cylinder</th><th>tsdf</th>" in page
+    assert "the same scale for every run" in page
+    missing = CliRunner().invoke(cli, ["report", "-o", str(tmp_path / "x"), "--compare", str(tmp_path)])
+    assert missing.exit_code == 1 and "summary.json: missing; run `cellscan report`" in missing.output

@@ -19,11 +19,11 @@ from cellscan.pipeline.cli.options import (
 )
 from cellscan.pipeline.config import load_config, parse_transform, transform_from_table
 from cellscan.pipeline.runner import StageRun, run_stage
+from cellscan.reports.compare import compare
 from cellscan.stages.report import ReportSettings
 
 reference_option = click.option(
     "--reference",
-    required=True,
     type=click.Path(exists=True, dir_okay=False, path_type=Path),
     help="CAD mesh (STL, OBJ, PLY with faces) or reference scan (PLY cloud, normals optional).",
 )
@@ -89,11 +89,25 @@ def with_report_options(func: Any) -> Any:
 @click.command("report")
 @workspace_option
 @reference_option
+@click.option(
+    "--compare",
+    "compare_with",
+    multiple=True,
+    type=click.Path(exists=True, file_okay=False, path_type=Path),
+    help="Workspaces with a report to set side by side; the page goes to -o/compare.html. Repeat it.",
+)
 @config_option
 @with_report_options
 @force_option
 @library_errors
-def report_command(ws: Path, reference: Path, config: Path | None, force: bool, **opts: Any) -> None:
+def report_command(
+    ws: Path,
+    reference: Path | None,
+    config: Path | None,
+    force: bool,
+    compare_with: tuple[Path, ...],
+    **opts: Any,
+) -> None:
     """Compare WS/merge/cloud.ply with the reference: WS/report/deviation.{parquet,ply}, summary.json.
 
     Deviation is point-to-triangle for a mesh (signed), and to a local least-squares plane of the 6
@@ -102,6 +116,13 @@ def report_command(ws: Path, reference: Path, config: Path | None, force: bool, 
     \b
     Example:
       cellscan report -o ws --reference part_a.stl --part-pose 1.1,0,0,0,0,0 --tolerance 0.5
+      cellscan report -o cmp --compare ws-cylinder --compare ws-tsdf --compare ws-b3
     """
+    if compare_with:
+        page = compare(list(compare_with), ws)
+        echo(f"compare: {len(compare_with)} runs side by side -> {page}")
+        return
+    if reference is None:
+        raise click.UsageError("--reference is required (unless --compare is given)")
     run = run_stage(ws, "report", report_settings(config, opts), {"reference": reference}, force=force)
     show(run, ws)

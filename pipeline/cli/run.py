@@ -32,7 +32,7 @@ from cellscan.stages.merge import MergeSettings
 @force_option
 @library_errors
 def run_command(
-    recording: Path, ws: Path, reference: Path, config: Path | None, force: bool, **opts: Any
+    recording: Path, ws: Path, reference: Path | None, config: Path | None, force: bool, **opts: Any
 ) -> None:
     """Run ingest, merge and report on RECORDING into WS (stages that are up to date are skipped).
 
@@ -40,6 +40,10 @@ def run_command(
     Example:
       cellscan run scan_a -o ws --reference part_a.stl --part-pose 1.1,0,0,0,0,0
     """
+    if reference is None:
+        raise click.UsageError("--reference is required")
+    if reference is None:
+        raise click.UsageError("--reference is required")
     ingested = run_stage(
         ws, "ingest", settings_from(load_config(config)), {"recording": recording}, force=force
     )
