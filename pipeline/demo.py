@@ -21,7 +21,7 @@ from cellscan.recordings.scenes import scene_path
 from cellscan.recordings.sim.scan import SimScanSpec, simulate_capture
 from cellscan.recordings.sim.truth import read_truth_poses, truth_dir
 from cellscan.stages.ingest import IngestSettings, read_depth
-from cellscan.stages.merge import MergeSettings
+from cellscan.stages.merge import MergeSettings, evaluate
 from cellscan.stages.merge.ply import read_ply
 from cellscan.stages.report import ReportSettings
 
@@ -71,12 +71,8 @@ def run_demo(ws: Path, spec: SimScanSpec, max_frames: int | None) -> DemoResult:
 
 
 def mesh_distances(points: np.ndarray, scene: Path) -> np.ndarray:
-    """Unsigned distance (m) of points to a mesh (float32 queries: ~0.1 um at 1 m)."""
-    mesh = o3d.t.geometry.TriangleMesh.from_legacy(o3d.io.read_triangle_mesh(scene))
-    raycast = o3d.t.geometry.RaycastingScene()
-    raycast.add_triangles(mesh)
-    query = o3d.core.Tensor.from_numpy(np.ascontiguousarray(points, dtype=np.float32))
-    return np.asarray(raycast.compute_distance(query).numpy(), dtype=np.float64)
+    """Unsigned distance (m) of points to a mesh (exact point-to-triangle)."""
+    return evaluate.surface_distances(points, o3d.io.read_triangle_mesh(scene))
 
 
 def cloud_accuracy(cloud: Path, scene: Path) -> dict[str, float]:

@@ -66,7 +66,7 @@ def test_cloud_to_mesh_signed(tmp_path: Path) -> None:
     )
     assert signed
     assert abs(ours.mean() - cc[:, 3].mean()) < 1e-6
-    np.testing.assert_allclose(ours, cc[:, 3], atol=2e-6)
+    np.testing.assert_allclose(ours, cc[:, 3], atol=1e-6)
 
 
 def test_cloud_to_cloud_least_squares_local_model(tmp_path: Path) -> None:
@@ -128,3 +128,8 @@ def test_merged_cloud_against_the_part_mesh(tmp_path: Path) -> None:
     )
     ours_cc, _ = deviations(cc[:, :3], Reference(Path("part_a"), mesh, np.asarray(mesh.vertices), None))
     assert abs(ours_cc.mean() - cc[:, 3].mean()) < 1e-6
+    # Point by point too: Embree's float32 closest points alone were tens of um off on thin triangles.
+    np.testing.assert_allclose(np.abs(ours_cc), np.abs(cc[:, 3]), atol=1e-6)
+    # The sign is ill-defined where part A's overlapping solids share faces (non-manifold): a few
+    # points there may get the other sign than CloudCompare's.
+    assert np.mean(np.sign(ours_cc) == np.sign(cc[:, 3])) > 0.995

@@ -1,8 +1,9 @@
 """Accuracy of a merged cloud against the true scene: distances, coverage and honesty of error bounds.
 
-Distances are point-to-triangle (Open3D ``RaycastingScene``, Embree, float32). To keep float32 rounding
-far below the micrometre the mesh and the queries are first moved by the mesh's bounding-box centre (in
-float64), so coordinates stay within about a metre of zero (float32 step there: 0.1 um or less).
+Distances are point-to-triangle: Open3D's ``RaycastingScene`` (Embree, float32, mesh and queries moved
+by the mesh's bounding-box centre) finds the closest triangle, and the distance is recomputed exactly in
+float64 among that triangle's neighbours (:mod:`cellscan.stages.merge.exact`): Embree's float32
+closest point loses tens of micrometres on long thin triangles.
 """
 
 from __future__ import annotations
@@ -44,6 +45,20 @@ class _Surface:
             _tensor(self.triangles, o3c.uint32),
         )
         self.scene.add_triangles(*self._arrays)
+        self._rings: tuple[np.ndarray, np.ndarray] | None = None
+
+    def exact(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Exact float64 (distance, closest point, triangle) for each point; see ``exact.py``."""
+        from cellscan.stages.merge.exact import neighbourhoods, refine
+
+        if self._rings is None:
+            self._rings = neighbourhoods(self.triangles, len(self.vertices))
+        seeds = (
+            self.scene.compute_closest_points(self.query(points))["primitive_ids"].numpy().astype(np.int64)
+        )
+        return refine(
+            np.ascontiguousarray(points, dtype=np.float64), seeds, self.vertices, self.triangles, *self._rings
+        )
 
     def query(self, points: np.ndarray) -> o3c.Tensor:
         """Points (N, 3) as a recentred float32 tensor."""
@@ -63,7 +78,7 @@ def surface_distances(points: np.ndarray, mesh: MeshLike) -> np.ndarray:
     surface = _Surface(mesh)
     if len(points) == 0:
         return np.empty(0, dtype=np.float64)
-    return np.asarray(surface.scene.compute_distance(surface.query(points)).numpy(), dtype=np.float64)
+    return surface.exact(points)[0]
 
 
 def signed_distances(points: np.ndarray, mesh: MeshLike) -> np.ndarray:
@@ -85,13 +100,11 @@ def signed_distances(points: np.ndarray, mesh: MeshLike) -> np.ndarray:
     surface = _Surface(mesh)
     if len(points) == 0:
         return np.empty(0, dtype=np.float64)
-    query = surface.query(points)
+    distance, closest, _, normal = surface.exact(points)
     if surface.watertight:
-        return np.asarray(surface.scene.compute_signed_distance(query).numpy(), dtype=np.float64)
-    closest = surface.scene.compute_closest_points(query)
-    offset = query.numpy().astype(np.float64) - closest["points"].numpy()
-    distance = np.linalg.norm(offset, axis=1)
-    side = np.einsum("ij,ij->i", offset, closest["primitive_normals"].numpy().astype(np.float64))
+        inside = surface.scene.compute_signed_distance(surface.query(points)).numpy() < 0
+        return np.asarray(np.where(inside, -distance, distance))
+    side = np.einsum("ij,ij->i", np.asarray(points, dtype=np.float64) - closest, normal)
     return np.asarray(np.where(side < 0, -distance, distance))
 
 
