@@ -223,6 +223,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--keep-accuracy", action="store_true", help="Reuse the accuracy rows of --out.")
+    parser.add_argument("--keep-speed", action="store_true", help="Reuse the speed and memory rows of --out.")
     args = parser.parse_args()
     result: dict[str, Any] = {
         "benchmark": "merge: accuracy, speed, memory, uncertainty honesty (cylinder merge vs Open3D TSDF)",
@@ -233,8 +234,12 @@ def main() -> None:
         result["accuracy"] = json.loads(args.out.read_text())["accuracy"]
     else:
         result["accuracy"] = accuracy_rows(args.frames)
-    result["speed"] = speed_rows(args.frames)
-    result["memory"] = memory_rows(args.frames)
+    if args.keep_speed and args.out.exists():
+        previous = json.loads(args.out.read_text())
+        result["speed"], result["memory"] = previous["speed"], previous["memory"]
+    else:
+        result["speed"] = speed_rows(args.frames)
+        result["memory"] = memory_rows(args.frames)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")
     d415 = next(
