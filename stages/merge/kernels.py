@@ -310,6 +310,24 @@ def _axis_key(centroid: np.ndarray, normal: np.ndarray, i: int | np.int64, t: fl
 
 
 @nb.njit(cache=True, inline="always")
+def _axis_keys(
+    centroid: np.ndarray, normal: np.ndarray, i: int | np.int64, voxel: float, out: np.ndarray
+) -> int:
+    """Fill ``out`` with the distinct voxel keys on voxel i's axis (half-voxel steps); return how many."""
+    steps = (out.shape[0] - 1) // 2
+    inv = 1.0 / voxel
+    n = 0
+    last = EMPTY
+    for k in range(-steps, steps + 1):
+        key = _axis_key(centroid, normal, i, k * 0.5 * voxel, inv)
+        if key != last:
+            out[n] = key
+            n += 1
+            last = key
+    return n
+
+
+@nb.njit(cache=True, inline="always")
 def _off_axis2(
     points: np.ndarray, j: int | np.int64, centroid: np.ndarray, normal: np.ndarray, i: int | np.int64
 ) -> float:
@@ -342,19 +360,12 @@ def suppress_along_normals(
         How many voxels were suppressed.
     """
     suppressed = 0
-    steps = int(np.ceil(half_height / (0.5 * voxel)))
-    inv = 1.0 / voxel
+    buf = np.empty(2 * int(np.ceil(half_height / (0.5 * voxel))) + 1, np.int64)
     for i in range(first, centroid.shape[0]):
         if not active[i]:
             continue
-        last = EMPTY
-        for k in range(-steps, steps + 1):
-            t = k * 0.5 * voxel
-            key = _axis_key(centroid, normal, i, t, inv)
-            if key == last:
-                continue
-            last = key
-            j = lookup(voxel_keys, voxel_vals, key)
+        for m in range(_axis_keys(centroid, normal, i, voxel, buf)):
+            j = lookup(voxel_keys, voxel_vals, buf[m])
             if j < 0 or j == i or not active[j]:
                 continue
             if j >= first and (strength[j] < strength[i] or (strength[j] == strength[i] and j > i)):
@@ -381,18 +392,11 @@ def on_existing_axis(
 
     Such candidates are depth noise around a surface already represented: they are not allocated.
     """
-    steps = int(np.ceil(half_height / (0.5 * voxel)))
-    inv = 1.0 / voxel
+    buf = np.empty(2 * int(np.ceil(half_height / (0.5 * voxel))) + 1, np.int64)
     out = np.zeros(centroid.shape[0], np.bool_)
     for i in range(centroid.shape[0]):
-        last = EMPTY
-        for k in range(-steps, steps + 1):
-            t = k * 0.5 * voxel
-            key = _axis_key(centroid, normal, i, t, inv)
-            if key == last:
-                continue
-            last = key
-            j = lookup(voxel_keys, voxel_vals, key)
+        for m in range(_axis_keys(centroid, normal, i, voxel, buf)):
+            j = lookup(voxel_keys, voxel_vals, buf[m])
             if j < 0 or not active[j]:
                 continue
             if _off_axis2(voxel_centroid, j, centroid, normal, i) < voxel * voxel:
@@ -425,19 +429,14 @@ def axis_entries(
     keys = np.empty(count, np.int64)
     owners = np.empty(count, np.int64)
     n = 0
-    inv = 1.0 / voxel
+    buf = np.empty(2 * steps + 1, np.int64)
     for i in range(first, centroid.shape[0]):
         if not active[i]:
             continue
-        last = EMPTY
-        for k in range(-steps, steps + 1):
-            t = k * 0.5 * voxel
-            key = _axis_key(centroid, normal, i, t, inv)
-            if key != last:
-                keys[n] = key
-                owners[n] = i
-                n += 1
-                last = key
+        for m in range(_axis_keys(centroid, normal, i, voxel, buf)):
+            keys[n] = buf[m]
+            owners[n] = i
+            n += 1
     return keys[:n], owners[:n]
 
 
