@@ -27,8 +27,12 @@ def _tensor(array: np.ndarray, dtype: o3c.Dtype) -> o3c.Tensor:
     return o3c.Tensor(np.ascontiguousarray(array), dtype, _CPU)
 
 
-class _Surface:
-    """A mesh in a ray-casting scene, recentred for float32 accuracy."""
+class Surface:
+    """A mesh ready for distance queries (ray-casting scene, recentred; exact refinement tables).
+
+    Build it once per mesh and pass it where a mesh is expected: the scene and the neighbour rings are
+    the costly part of a query.
+    """
 
     def __init__(self, mesh: MeshLike) -> None:
         legacy = mesh.to_legacy() if isinstance(mesh, o3d.t.geometry.TriangleMesh) else mesh
@@ -65,7 +69,11 @@ class _Surface:
         return _tensor(np.asarray(points, dtype=np.float64).reshape(-1, 3) - self.centre, o3c.float32)
 
 
-def surface_distances(points: np.ndarray, mesh: MeshLike) -> np.ndarray:
+def _surface(mesh: MeshLike | Surface) -> Surface:
+    return mesh if isinstance(mesh, Surface) else Surface(mesh)
+
+
+def surface_distances(points: np.ndarray, mesh: MeshLike | Surface) -> np.ndarray:
     """Unsigned distance (m) from each point to the nearest triangle of ``mesh``.
 
     Args:
@@ -75,13 +83,13 @@ def surface_distances(points: np.ndarray, mesh: MeshLike) -> np.ndarray:
     Returns:
         (N,) float64 distances (computed in float32 after recentring; see the module docstring).
     """
-    surface = _Surface(mesh)
+    surface = _surface(mesh)
     if len(points) == 0:
         return np.empty(0, dtype=np.float64)
     return surface.exact(points)[0]
 
 
-def signed_distances(points: np.ndarray, mesh: MeshLike) -> np.ndarray:
+def signed_distances(points: np.ndarray, mesh: MeshLike | Surface) -> np.ndarray:
     """Signed distance (m) to ``mesh``: positive outside (on the side the triangle normals face).
 
     A watertight mesh gets Open3D's ``compute_signed_distance`` (inside/outside by ray parity). The
@@ -97,7 +105,7 @@ def signed_distances(points: np.ndarray, mesh: MeshLike) -> np.ndarray:
     Returns:
         (N,) float64 signed distances.
     """
-    surface = _Surface(mesh)
+    surface = _surface(mesh)
     if len(points) == 0:
         return np.empty(0, dtype=np.float64)
     distance, closest, _, normal = surface.exact(points)
@@ -127,7 +135,7 @@ def accuracy(points: np.ndarray, mesh: MeshLike) -> dict[str, float]:
     }
 
 
-def sample_surface(mesh: MeshLike, samples: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def sample_surface(mesh: MeshLike | Surface, samples: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Points uniformly distributed over the mesh's area, with their triangles' unit normals.
 
     numpy's generator instead of Open3D's ``sample_points_uniformly``: that one draws from a global
@@ -136,10 +144,10 @@ def sample_surface(mesh: MeshLike, samples: int, seed: int = 0) -> tuple[np.ndar
     Returns:
         (samples, 3) points and (samples, 3) normals.
     """
-    return _sample(_Surface(mesh), samples, seed)
+    return _sample(_surface(mesh), samples, seed)
 
 
-def _sample(s: _Surface, samples: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+def _sample(s: Surface, samples: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     corners = s.vertices[s.triangles]  # (T, 3, 3)
     cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
     area = np.linalg.norm(cross, axis=1)
@@ -191,7 +199,7 @@ def observable_surface(
     Returns:
         (M, 3) observable samples.
     """
-    surface = _Surface(mesh)
+    surface = _surface(mesh)
     points, normals = _sample(surface, samples, seed)
     seen = np.zeros(len(points), dtype=bool)
     cos_limit = math.cos(math.radians(grazing_limit_deg))
@@ -239,7 +247,7 @@ def _project(camera: CameraIntrinsics, local: np.ndarray) -> tuple[np.ndarray, n
     return uv[:, 0], uv[:, 1]
 
 
-def _unoccluded(surface: _Surface, points: np.ndarray, origin: np.ndarray, tol_m: float) -> np.ndarray:
+def _unoccluded(surface: Surface, points: np.ndarray, origin: np.ndarray, tol_m: float) -> np.ndarray:
     """Mask of the points whose ray from ``origin`` first hits the surface within ``tol_m`` of them."""
     if len(points) == 0:
         return np.zeros(0, dtype=bool)

@@ -7,6 +7,7 @@ neighbour would overstate the error by the point spacing); optional best-fit (IC
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +15,7 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from cellscan.stages.errors import StageError
-from cellscan.stages.merge.evaluate import sample_surface, signed_distances
+from cellscan.stages.merge.evaluate import Surface, sample_surface, signed_distances
 
 LOCAL_FIT_NEIGHBOURS = 6  # CloudCompare's C2C least-squares local model with KNN 6
 
@@ -31,6 +32,12 @@ class Reference:
     mesh: o3d.geometry.TriangleMesh | None
     points: np.ndarray
     normals: np.ndarray | None
+
+    @cached_property
+    def surface(self) -> Surface:
+        """The mesh prepared once for every distance query and sample of this report."""
+        assert self.mesh is not None
+        return Surface(self.mesh)
 
     @property
     def kind(self) -> str:
@@ -67,7 +74,7 @@ def deviations(points: np.ndarray, reference: Reference) -> tuple[np.ndarray, bo
     least-squares local model), signed when the reference has normals, unsigned otherwise.
     """
     if reference.mesh is not None:
-        return signed_distances(points, reference.mesh), True
+        return signed_distances(points, reference.surface), True
     # As CloudCompare's C2C least-squares local model: the plane through the 6 reference points around
     # the nearest reference point (its k nearest, itself included).
     k = min(LOCAL_FIT_NEIGHBOURS, len(reference.points))
@@ -91,7 +98,7 @@ def best_fit(points: np.ndarray, reference: Reference, max_distance_m: float) ->
     """The rigid transform (4x4) that best aligns the points to the reference (point-to-plane ICP)."""
     target = o3d.geometry.PointCloud()
     if reference.mesh is not None:
-        samples, normals = sample_surface(reference.mesh, max(50_000, 2 * len(points)), seed=0)
+        samples, normals = sample_surface(reference.surface, max(50_000, 2 * len(points)), seed=0)
         target.points, target.normals = (
             o3d.utility.Vector3dVector(samples),
             o3d.utility.Vector3dVector(normals),
@@ -135,7 +142,7 @@ def statistics(deviation: np.ndarray, tolerance_m: float) -> dict[str, float]:
 def reference_coverage(points: np.ndarray, reference: Reference, within_m: float = 0.0015) -> float:
     """Share of the reference surface (sampled) with a measured point within ``within_m``."""
     if reference.mesh is not None:
-        samples, _ = sample_surface(reference.mesh, 100_000, seed=0)
+        samples, _ = sample_surface(reference.surface, 100_000, seed=0)
     else:
         samples = reference.points
     distance, _ = cKDTree(points).query(samples, k=1, distance_upper_bound=within_m)
