@@ -125,6 +125,19 @@ def test_range_and_bounding_box_filter_first() -> None:
     assert len(cloud.points) and np.all(np.abs(cloud.points[:, :2]) < 0.031)
 
 
+@pytest.mark.parametrize("limit", ["min_range_m", "max_range_m"])
+def test_a_surface_near_a_range_limit_is_not_biased(limit: str) -> None:
+    # The plane is 3 mm inside the limit, at 1 sigma: cutting each noisy sample at the limit would keep
+    # one tail of the noise and move the surface by 0.29 sigma = 0.9 mm (the truncated normal's mean).
+    sigma = 0.003
+    inside = 0.353 if limit == "max_range_m" else 0.347
+    settings = {"buffer_s": 0.5, "normal_radius_m": 4 * sigma, limit: inside}
+    cloud = run(plane_frames(40, sigma, seed=3), **settings).finish()
+    near = central(cloud.points)
+    assert near.sum() > 500
+    assert abs(float(np.mean(cloud.points[near, 2]))) < 0.1 * sigma
+
+
 def test_memory_holds_one_round_of_frames() -> None:
     merger = run(plane_frames(30, 0.001), buffer_s=0.2)
     assert len(merger.buffer) <= 7  # 0.2 s at 30 fps

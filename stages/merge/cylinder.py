@@ -1,16 +1,21 @@
 """The paper's streaming merge (Malhan et al., section 8) with its uncertainty model (section 9).
 
-Frames arrive one by one (offline from ingest artefacts, or live from a driver). Points outside the
-acceptable range (30-45 cm by default) are dropped first. Rounds of ``buffer_s`` seconds of frames
-(5 s) make up the live buffer:
+Frames arrive one by one (offline from ingest artefacts, or live from a driver). The acceptable range
+(30-45 cm by default) and the bounding box are applied first, as the paper does, but to where the
+surface is rather than to each noisy sample: a voxel takes a point only when the voxel's centroid is
+in range of that camera, and points are cut beforehand only at the limits widened by h / 2, the
+gate's reach. (Cutting the samples themselves keeps one tail of the noise at the
+range limits and pulled those surfaces by 0.2-0.6 mm at sigma = 5 mm.) Rounds of ``buffer_s`` seconds
+of frames (5 s) make up the live buffer:
 
 - while a round fills, each frame's points update the existing voxels at once with the cylinder rule
   (a point counts for voxel V_i if it lies in the cylinder of radius r and height h around V_i's
   centroid along its normal, searched only in the voxels along that normal, the paper's N_i), and the
   points of voxels never seen before are summed into a pending table;
-- at the end of the round, pending voxels with enough points are initialised: normal = the
-  eigenvector of the smallest eigenvalue of the covariance of the points within ``normal_radius_m``
-  (the paper says the greatest; for a surface the normal is the direction of least spread; the radius
+- at the end of the round, pending voxels with enough points within the strict range are
+  initialised: normal = the eigenvector of the smallest eigenvalue of the covariance of the points
+  within ``normal_radius_m`` of the voxel (a sphere of cells a quarter of the radius a side; the paper
+  says the greatest eigenvalue; for a surface the normal is the direction of least spread; the radius
   must dwarf the depth noise), oriented towards the cameras; centroid = the mean of their points moved
   onto the plane fitted to that neighbourhood; N_i = the voxels on the axis within +-h/2, kept
   constant. Candidates on the axis of an existing voxel are claimed by it, and new voxels stacked on
@@ -37,8 +42,11 @@ from cellscan.recordings.camera import CameraIntrinsics
 from cellscan.stages.merge import kernels as k
 from cellscan.stages.merge.source import PosedFrame
 
-STAT_COLUMNS = 13
+STAT_COLUMNS = 14
 MIN_NEIGHBOURHOOD = 30
+# Cells of the neighbourhood table per normal radius: fine enough that the cells whose centres are
+# within the radius make a fair sphere.
+HOOD_CELLS_PER_RADIUS = 4
 
 
 @dataclass(frozen=True)
@@ -52,8 +60,8 @@ class CylinderSettings:
         radius_m: Cylinder radius r (paper: 1 mm).
         height_m: Cylinder height h (paper: 3 sigma + 5 mm = 20 mm).
         buffer_s: Length of a round (live buffer), seconds of frame stamps.
-        min_points: Points a voxel needs in a round to be initialised.
-        normal_radius_m: Half-width of the neighbourhood whose points give a new voxel its normal (PCA);
+        min_points: Points within the strict range and box a voxel needs in a round to be initialised.
+        normal_radius_m: Radius of the neighbourhood whose points give a new voxel its normal (PCA);
             it must be well above the depth noise (about 3 sigma), or the noise decides the normal.
         camera_sigma_m: Camera depth sigma for the uncertainty model; None uses each voxel's spread.
         omega_m: Calibration and robot error added to the uncertainty (paper: 0.7 mm).
@@ -157,9 +165,10 @@ class CylinderMerge:
         self.link_next = np.full(1 << 17, k.EMPTY, np.int64)
         self.link_voxel = np.full(1 << 17, k.EMPTY, np.int64)
         self.n_links = 0
-        # Every point summed at initialisation time, in coarse cells about normal_radius_m a side, kept
-        # so that a voxel initialised late still gets its normal from all the surface around it.
-        self.factor = max(1, round(settings.normal_radius_m / settings.voxel_m))
+        # Every point summed at initialisation time, in coarse cells a quarter of normal_radius_m a side,
+        # kept so that a voxel initialised late still gets its normal from all the surface around it.
+        self.factor = max(1, round(settings.normal_radius_m / (HOOD_CELLS_PER_RADIUS * settings.voxel_m)))
+        self.reach = int(np.ceil(settings.normal_radius_m / (self.factor * settings.voxel_m))) + 1
         self.hkeys, self.hvals = _table(1 << 16)
         self.hood = np.zeros((1 << 14, STAT_COLUMNS))
         self.n_hood = 0
@@ -256,6 +265,7 @@ class CylinderMerge:
             pend.keys,
             pend.vals,
             pend.stats,
+            pend.used,
             collect,
         )
 
@@ -303,9 +313,18 @@ class CylinderMerge:
         if not len(keys):
             return
         self._remember(keys, stats)
-        hood = k.neighbourhood_stats(keys, self.hood, self.hkeys, self.hvals, self.s.voxel_m, self.factor)
+        hood = k.neighbourhood_stats(
+            keys,
+            self.hood,
+            self.hkeys,
+            self.hvals,
+            self.s.voxel_m,
+            self.factor,
+            self.reach,
+            self.s.normal_radius_m,
+        )
         # A normal from a handful of points is noise: ask for a real neighbourhood.
-        ok = (stats[:, 0] >= self.s.min_points) & (hood[:, 0] >= MIN_NEIGHBOURHOOD)
+        ok = (stats[:, 13] >= self.s.min_points) & (hood[:, 0] >= MIN_NEIGHBOURHOOD)
         keys, stats, hood = keys[ok], stats[ok], hood[ok]
         normal, flat = _normals(hood)
         keys, stats, hood, normal = keys[flat], stats[flat], hood[flat], normal[flat]

@@ -10,6 +10,10 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+# OpenMP first (libgomp is installed for open3d): numba's default tries TBB first and warns on the
+# older TBB that ships with some systems.
+nb.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]  # type: ignore[attr-defined]
+
 EMPTY = np.int64(-1)
 CLAIMED = np.int64(-2)  # a key on the axis of an existing voxel: never a voxel of its own
 BIAS = 1 << 20  # voxel coordinates are offset by 2^20 and packed in 21 bits each
@@ -60,6 +64,24 @@ def insert(table_keys: np.ndarray, table_vals: np.ndarray, key: np.int64, value:
         s = (s + 1) & mask
 
 
+@nb.njit(cache=True, inline="always")
+def _voxel_in_view(centroid: np.ndarray, j: int | np.int64, pose: np.ndarray, limits: np.ndarray) -> bool:
+    """Whether voxel j's centroid is in the acceptable range of this camera and in the bounding box.
+
+    The range is judged on where the surface is, not on each noisy sample: cutting samples at the
+    range limits would keep only one tail of the noise there and bias those surfaces by a sizeable
+    part of sigma (0.6 mm at sigma = 5 mm).
+    """
+    c0, c1, c2 = centroid[j, 0], centroid[j, 1], centroid[j, 2]
+    zj = (c0 - pose[0, 3]) * pose[0, 2] + (c1 - pose[1, 3]) * pose[1, 2] + (c2 - pose[2, 3]) * pose[2, 2]
+    return bool(
+        limits[0] <= zj <= limits[1]
+        and limits[2] <= c0 <= limits[5]
+        and limits[3] <= c1 <= limits[6]
+        and limits[4] <= c2 <= limits[7]
+    )
+
+
 @nb.njit(cache=True, nogil=True)
 def accumulate_frame(
     depth: np.ndarray,
@@ -85,6 +107,7 @@ def accumulate_frame(
     pend_keys: np.ndarray,
     pend_vals: np.ndarray,
     pend_stats: np.ndarray,
+    pend_used: int,
     collect_pending: bool,
 ) -> tuple[int, int, int]:
     """Apply the cylinder rule of one frame's points to the voxels' accumulators.
@@ -95,6 +118,8 @@ def accumulate_frame(
         rays: (H, W, 3) per-pixel rays (x/z, y/z, 1).
         pose: base_T_camera.
         limits: [zmin, zmax, xmin, ymin, zmin_box, xmax, ymax, zmax_box] (range, then bounding box).
+            A voxel takes a point only if the voxel itself is within them, seen from this camera;
+            points are first cut at the limits widened by h / 2, the gate's reach along the normal.
         voxel: Voxel edge, m.
         radius: Cylinder radius r.
         half_height: Half the cylinder height, h / 2.
@@ -112,8 +137,9 @@ def accumulate_frame(
         voxel_vals: Hash values of the voxel table.
         pend_keys: Hash keys of the pending table (keys of voxels not yet initialised).
         pend_vals: Hash values of the pending table (row in pend_stats).
-        pend_stats: (P, 13) pending sums: count, sum x (3), sum xx^T upper (6), sum view (3), relative
-            to the voxel's corner.
+        pend_stats: (P, 14) pending sums: count, sum x (3), sum xx^T upper (6), sum view (3), relative
+            to the voxel's corner, and the count of points within the strict limits.
+        pend_used: Rows of ``pend_stats`` in use.
         collect_pending: Accumulate points of unknown voxels into the pending table.
 
     Returns:
@@ -122,17 +148,18 @@ def accumulate_frame(
     height, width = depth.shape
     in_range = 0
     used = 0
-    n_pend = 0
-    for i in range(pend_vals.shape[0]):
-        if pend_keys[i] != EMPTY:
-            n_pend += 1
+    n_pend = pend_used
     r2 = radius * radius
     inv = 1.0 / voxel
     cam = pose[:3, 3]
+    m = half_height
+    view = np.zeros(centroid.shape[0], np.bool_)
+    for j in range(first_voxel, centroid.shape[0]):
+        view[j] = active[j] and _voxel_in_view(centroid, j, pose, limits)
     for v in range(height):
         for u in range(width):
             z = depth[v, u] * scale
-            if z < limits[0] or z > limits[1] or z <= 0.0:
+            if z < limits[0] - m or z > limits[1] + m or z <= 0.0:
                 continue
             px = rays[v, u, 0] * z
             py = rays[v, u, 1] * z
@@ -140,15 +167,26 @@ def accumulate_frame(
             x1 = pose[1, 0] * px + pose[1, 1] * py + pose[1, 2] * z + pose[1, 3]
             x2 = pose[2, 0] * px + pose[2, 1] * py + pose[2, 2] * z + pose[2, 3]
             if (
-                x0 < limits[2]
-                or x1 < limits[3]
-                or x2 < limits[4]
-                or x0 > limits[5]
-                or x1 > limits[6]
-                or x2 > limits[7]
+                x0 < limits[2] - m
+                or x1 < limits[3] - m
+                or x2 < limits[4] - m
+                or x0 > limits[5] + m
+                or x1 > limits[6] + m
+                or x2 > limits[7] + m
             ):
                 continue
-            in_range += 1
+            # Branch-free: these tests fail at random near the limits, where branches mispredict.
+            strict = (
+                (z >= limits[0])
+                & (z <= limits[1])
+                & (x0 >= limits[2])
+                & (x1 >= limits[3])
+                & (x2 >= limits[4])
+                & (x0 <= limits[5])
+                & (x1 <= limits[6])
+                & (x2 <= limits[7])
+            )
+            in_range += strict
             ix = int(np.floor(x0 * inv))
             iy = int(np.floor(x1 * inv))
             iz = int(np.floor(x2 * inv))
@@ -158,7 +196,7 @@ def accumulate_frame(
             while link != EMPTY:
                 j = link_voxel[link]
                 link = link_next[link]
-                if j < first_voxel or not active[j]:
+                if j < first_voxel or not view[j]:
                     continue
                 d0 = x0 - centroid[j, 0]
                 d1 = x1 - centroid[j, 1]
@@ -203,6 +241,7 @@ def accumulate_frame(
             st[10] += cam[0] - x0
             st[11] += cam[1] - x1
             st[12] += cam[2] - x2
+            st[13] += strict
     return in_range, used, n_pend
 
 
@@ -241,7 +280,7 @@ def add_coarse(
     return used
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, parallel=True)
 def neighbourhood_stats(
     keys: np.ndarray,
     coarse: np.ndarray,
@@ -249,31 +288,42 @@ def neighbourhood_stats(
     table_vals: np.ndarray,
     voxel: float,
     factor: int,
+    reach: int,
+    radius: float,
 ) -> np.ndarray:
-    """Sum, for each voxel, the coarse cells around its own (3 x 3 x 3 of ``factor`` voxels a side).
+    """Sum, for each voxel, the coarse cells (``factor`` voxels a side) around it within ``radius``.
+
+    The cells within ``reach`` of the voxel's own coarse cell count when their centres lie within
+    ``radius`` of the voxel's centre: a sphere, so the neighbourhood is centred on the voxel.
 
     Returns:
-        (P, 13) count, sum x (3), sum xx^T upper (6) and sum view (3), with x in the frame of the
+        (P, 14) count, sum x (3), sum xx^T upper (6) and sum view (3), with x in the frame of the
         voxel's own corner so the covariance keeps its precision.
     """
     out = np.zeros((keys.shape[0], coarse.shape[1]))
     size = factor * voxel
-    for p in range(keys.shape[0]):
+    r2 = radius * radius
+    for p in nb.prange(keys.shape[0]):  # rows are independent: the same sums whatever the threads
         key = keys[p]
         ix = int(key & MASK) - BIAS
         iy = int((key >> 21) & MASK) - BIAS
         iz = int((key >> 42) & MASK) - BIAS
         cx, cy, cz = ix // factor, iy // factor, iz // factor
-        for dx in range(-1, 2):
-            for dy in range(-1, 2):
-                for dz in range(-1, 2):
-                    q = lookup(table_keys, table_vals, pack(cx + dx, cy + dy, cz + dz))
-                    if q == EMPTY:
-                        continue
+        for dx in range(-reach, reach + 1):
+            for dy in range(-reach, reach + 1):
+                for dz in range(-reach, reach + 1):
                     # Coarse cell corner relative to this voxel's corner.
                     o0 = (cx + dx) * size - ix * voxel
                     o1 = (cy + dy) * size - iy * voxel
                     o2 = (cz + dz) * size - iz * voxel
+                    e0 = o0 + 0.5 * (size - voxel)
+                    e1 = o1 + 0.5 * (size - voxel)
+                    e2 = o2 + 0.5 * (size - voxel)
+                    if e0 * e0 + e1 * e1 + e2 * e2 > r2:
+                        continue
+                    q = lookup(table_keys, table_vals, pack(cx + dx, cy + dy, cz + dz))
+                    if q == EMPTY:
+                        continue
                     _shift_add(out[p], coarse[q], o0, o1, o2)
     return out
 
@@ -294,9 +344,8 @@ def _shift_add(out: np.ndarray, st: np.ndarray, o0: float, o1: float, o2: float)
     out[7] += st[7] + 2 * o1 * st[2] + n * o1 * o1
     out[8] += st[8] + o1 * st[3] + o2 * st[2] + n * o1 * o2
     out[9] += st[9] + 2 * o2 * st[3] + n * o2 * o2
-    out[10] += st[10]
-    out[11] += st[11]
-    out[12] += st[12]
+    for c in range(10, out.shape[0]):
+        out[c] += st[c]
 
 
 @nb.njit(cache=True, inline="always")

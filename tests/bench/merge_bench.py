@@ -105,7 +105,7 @@ def accuracy_rows(frames: int) -> list[dict[str, Any]]:
                     "method": method,
                     "frames": frames,
                     "points": len(cloud.points),
-                    **{k: round(v * 1e3, 4) for k, v in acc.items() if k.endswith("_m")},
+                    **{k[:-2] + "_mm": round(v * 1e3, 4) for k, v in acc.items() if k.endswith("_m")},
                     "coverage": round(evaluate.coverage(cloud.points, observable), 4),
                     "fps": round(frames / seconds, 1),
                 }
