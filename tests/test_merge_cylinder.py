@@ -204,5 +204,9 @@ def test_cli_merge_runs_skips_and_needs_ingest(tmp_path: Path) -> None:
     assert "merge (cylinder): 6 frames ->" in first.output
     assert json.loads((ws / "merge" / "manifest.json").read_text())["parameters"]["voxel_m"] == 0.003
     assert "up to date" in CliRunner().invoke(cli, ["merge", "-o", str(ws), "--voxel", "0.003"]).output
+    noisy = ["merge", "-o", str(ws), "--voxel", "0.003", "--normal-radius", "0.016", "--min-points", "5"]
+    assert CliRunner().invoke(cli, noisy).exit_code == 0
+    params = json.loads((ws / "merge" / "manifest.json").read_text())["parameters"]
+    assert (params["normal_radius_m"], params["min_points"]) == (0.016, 5)
     bad = CliRunner().invoke(cli, ["merge", "-o", str(ws), "--bbox", "1,2,3"])
     assert bad.exit_code == 1 and "--bbox: expected xmin,ymin,zmin,xmax,ymax,zmax" in bad.output

@@ -58,6 +58,15 @@ def settings_from(opts: dict[str, Any]) -> MergeSettings:
 @click.option("--height", "height_m", type=float, help="Cylinder height h in m [0.020].")
 @click.option("--buffer", "buffer_s", type=float, help="Round (live buffer) length in s [5].")
 @click.option(
+    "--normal-radius",
+    "normal_radius_m",
+    type=float,
+    help="Radius of the points giving a new voxel its normal in m, >= 3 sigma [0.006].",
+)
+@click.option(
+    "--min-points", type=int, help="Points in range a voxel needs in a round to be initialised [3]."
+)
+@click.option(
     "--sigma",
     "camera_sigma_m",
     type=float,
