@@ -138,6 +138,38 @@ def test_a_surface_near_a_range_limit_is_not_biased(limit: str) -> None:
     assert abs(float(np.mean(cloud.points[near, 2]))) < 0.1 * sigma
 
 
+def oblique_plane_frames(n: int, sigma: float, tilt_deg: float, seed: int = 0) -> list[PosedFrame]:
+    """Frames of the z = 0 plane from 0.37 m along a view tilted ``tilt_deg`` off its normal."""
+    rng = np.random.default_rng(seed)
+    tilt = np.radians(tilt_deg)
+    frames = []
+    for i in range(n):
+        x, y = rng.uniform(-0.004, 0.004, 2)
+        view = look_at(np.array([x + 0.37 * np.sin(tilt), y, 0.37 * np.cos(tilt)]), np.array([x, y, 0.0]))
+        depth = -view[2, 3] / (CAMERA.rays @ view[:3, :3].T)[..., 2]  # z-depth of each ray's hit
+        depth += sigma * rng.standard_normal(depth.shape)
+        frames.append(PosedFrame(i, i * FPS_NS, depth.astype(np.float32), 1.0, view))
+    return frames
+
+
+def test_an_oblique_view_of_a_plane_is_not_biased() -> None:
+    # Noise along rays 40 degrees off the normal also moves points sideways, in and out of the
+    # cylinder, but symmetrically: the centroids stay on the plane, with sigma cos(40 deg) / sqrt(n).
+    sigma, tilt = 0.005, 40.0
+    settings = CylinderSettings(buffer_s=0.5, normal_radius_m=0.016, min_range_m=0.2, max_range_m=0.6)
+    merger = CylinderMerge(CAMERA, settings)
+    for frame in oblique_plane_frames(40, sigma, tilt):
+        merger.add(frame)
+    cloud = merger.finish()
+    near = np.all(np.abs(cloud.points[:, :2]) < 0.03, axis=1) & (cloud.n > 30)
+    assert near.sum() > 500
+    z = cloud.points[near, 2]
+    assert abs(float(z.mean())) < 0.01 * sigma
+    normalised = np.abs(z) * np.sqrt(cloud.n[near]) / (sigma * np.cos(np.radians(tilt)))
+    assert np.median(normalised) == pytest.approx(0.674, abs=0.1)
+    assert np.median(cloud.normals[near, 2]) > 0.9998
+
+
 def test_memory_holds_one_round_of_frames() -> None:
     merger = run(plane_frames(30, 0.001), buffer_s=0.2)
     assert len(merger.buffer) <= 7  # 0.2 s at 30 fps
