@@ -257,7 +257,7 @@ class CylinderMerge:
             self.centroid,
             self.normal,
             self.anchor,
-            self.active,
+            self.active[: self.n_voxels],
             first_voxel,
             self.acc[slot],
             self.vkeys,
@@ -324,7 +324,7 @@ class CylinderMerge:
             self.s.normal_radius_m,
         )
         # A normal from a handful of points is noise: ask for a real neighbourhood.
-        ok = (stats[:, 13] >= self.s.min_points) & (hood[:, 0] >= MIN_NEIGHBOURHOOD)
+        ok = (stats[:, k.STRICT_COLUMN] >= self.s.min_points) & (hood[:, 0] >= MIN_NEIGHBOURHOOD)
         keys, stats, hood = keys[ok], stats[ok], hood[ok]
         normal, flat = _normals(hood)
         keys, stats, hood, normal = keys[flat], stats[flat], hood[flat], normal[flat]

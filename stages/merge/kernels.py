@@ -15,6 +15,7 @@ import numpy as np
 nb.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]  # type: ignore[attr-defined]
 
 EMPTY = np.int64(-1)
+STRICT_COLUMN = 13  # pending stats: count of the points within the strict limits
 CLAIMED = np.int64(-2)  # a key on the axis of an existing voxel: never a voxel of its own
 BIAS = 1 << 20  # voxel coordinates are offset by 2^20 and packed in 21 bits each
 MASK = (1 << 21) - 1
@@ -130,7 +131,7 @@ def accumulate_frame(
         centroid: (V, 3) voxel centroids (fixed during a round: they are the gate centres).
         normal: (V, 3) voxel normals.
         anchor: (V, 3) voxel anchors (sums are kept relative to them for precision).
-        active: (V,) voxel is kept (not suppressed).
+        active: (V,) voxel is kept (not suppressed), one entry per voxel so far.
         first_voxel: Only voxels with an id at least this are updated.
         acc: (V, 6) accumulators: count, sum(x - a) (3), sum(s), sum(s^2), s = (x - a) . n.
         voxel_keys: Hash keys of the voxel table (key -> voxel id).
@@ -153,8 +154,8 @@ def accumulate_frame(
     inv = 1.0 / voxel
     cam = pose[:3, 3]
     m = half_height
-    view = np.zeros(centroid.shape[0], np.bool_)
-    for j in range(first_voxel, centroid.shape[0]):
+    view = np.zeros(active.shape[0], np.bool_)  # this camera sees voxel j in range
+    for j in range(first_voxel, active.shape[0]):
         view[j] = active[j] and _voxel_in_view(centroid, j, pose, limits)
     for v in range(height):
         for u in range(width):
@@ -241,7 +242,7 @@ def accumulate_frame(
             st[10] += cam[0] - x0
             st[11] += cam[1] - x1
             st[12] += cam[2] - x2
-            st[13] += strict
+            st[STRICT_COLUMN] += strict
     return in_range, used, n_pend
 
 
