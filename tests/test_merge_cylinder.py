@@ -16,7 +16,7 @@ from cellscan.recordings.kinematics import look_at
 from cellscan.recordings.sim.depth_camera import DepthNoiseModel, SimulatedDepthCamera
 from cellscan.recordings.sim.scan import d415_intrinsics
 from cellscan.recordings.synthetic import pose
-from cellscan.stages.merge import CylinderMerge, CylinderSettings, MergeSettings, merge
+from cellscan.stages.merge import CylinderMerge, CylinderSettings, MergeSettings, kernels, merge
 from cellscan.stages.merge.ply import read_ply, write_ply
 from cellscan.stages.merge.source import PosedFrame
 
@@ -101,6 +101,44 @@ def test_cylinder_gate_at_half_height(offset_mm: float, accepted: bool) -> None:
     grew = after.n[np.isin(after.keys, same)] > before.n[np.isin(before.keys, same)]
     assert len(same) > 100
     assert (grew.mean() > 0.9) if accepted else not grew.any()
+
+
+@pytest.mark.parametrize("tilt_deg", [0.0, 3.0, 20.0, 60.0])
+def test_every_point_in_a_cylinder_is_tried_against_its_voxel(tilt_deg: float) -> None:
+    # With neighbours="cylinder". Points are tried only against the voxels listed under their own
+    # voxel's key. The axis alone (the paper's N_i, the default) is not enough: the 1 mm cylinder reaches into the voxels beside it wherever the axis runs off a
+    # voxel's centre, and for an axis a little off the grid that loss changes along the axis, which
+    # biases the centroid towards one side of the noise.
+    rng = np.random.default_rng(int(tilt_deg))
+    voxel, radius, half = 0.002, 0.001, 0.010
+    count = 50
+    centroid = rng.uniform(-0.01, 0.01, (count, 3))
+    azimuth = rng.uniform(0, 2 * np.pi, count)
+    tilt = np.radians(tilt_deg)
+    normal = np.stack(
+        [np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), np.full(count, np.cos(tilt))], 1
+    )
+    keys, owners = kernels.axis_entries(
+        0, centroid, normal, np.ones(count, np.bool_), voxel, half, radius, True
+    )
+    listed = set(zip(keys.tolist(), owners.tolist(), strict=True))
+    assert len(listed) == len(keys)  # no voxel is listed twice under one key: a point counts once
+    for i in range(count):
+        # Points all over the cylinder: along the axis, and out to its rim across it.
+        t = rng.uniform(-half, half, 4000)
+        u = np.cross(normal[i], [1.0, 0.0, 0.0] if abs(normal[i, 0]) < 0.9 else [0.0, 1.0, 0.0])
+        u /= np.linalg.norm(u)
+        w = np.cross(normal[i], u)
+        rho, phi = radius * np.sqrt(rng.uniform(0, 1, t.size)), rng.uniform(0, 2 * np.pi, t.size)
+        points = (
+            centroid[i]
+            + t[:, None] * normal[i]
+            + (rho * np.cos(phi))[:, None] * u
+            + (rho * np.sin(phi))[:, None] * w
+        )
+        ijk = np.floor(points / voxel).astype(np.int64)
+        for key in {int(kernels.pack(*v)) for v in ijk.tolist()}:
+            assert (key, i) in listed
 
 
 def test_a_voxel_at_a_crease_stays_on_the_surfaces() -> None:
@@ -237,8 +275,8 @@ def test_cli_merge_runs_skips_and_needs_ingest(tmp_path: Path) -> None:
     assert json.loads((ws / "merge" / "manifest.json").read_text())["parameters"]["voxel_m"] == 0.003
     assert "up to date" in CliRunner().invoke(cli, ["merge", "-o", str(ws), "--voxel", "0.003"]).output
     noisy = ["merge", "-o", str(ws), "--voxel", "0.003", "--normal-radius", "0.016", "--min-points", "5"]
-    assert CliRunner().invoke(cli, noisy).exit_code == 0
+    assert CliRunner().invoke(cli, [*noisy, "--neighbours", "cylinder"]).exit_code == 0
     params = json.loads((ws / "merge" / "manifest.json").read_text())["parameters"]
-    assert (params["normal_radius_m"], params["min_points"]) == (0.016, 5)
+    assert (params["normal_radius_m"], params["min_points"], params["neighbours"]) == (0.016, 5, "cylinder")
     bad = CliRunner().invoke(cli, ["merge", "-o", str(ws), "--bbox", "1,2,3"])
     assert bad.exit_code == 1 and "--bbox: expected xmin,ymin,zmin,xmax,ymax,zmax" in bad.output

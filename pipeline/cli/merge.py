@@ -81,6 +81,11 @@ def settings_from(opts: dict[str, Any]) -> MergeSettings:
 )
 @click.option("--threads", type=int, help="Frames merged in parallel [2].")
 @click.option(
+    "--neighbours",
+    type=click.Choice(["axis", "cylinder"]),
+    help="N_i: the voxels on a voxel's axis (paper) or all its cylinder reaches (exact, 1.4x time) [axis].",
+)
+@click.option(
     "--follow",
     type=click.Path(exists=True, path_type=Path),
     help="Merge this recording live while the replay driver plays it (no ingest needed).",

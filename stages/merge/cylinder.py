@@ -10,17 +10,18 @@ of frames (5 s) make up the live buffer:
 
 - while a round fills, each frame's points update the existing voxels at once with the cylinder rule
   (a point counts for voxel V_i if it lies in the cylinder of radius r and height h around V_i's
-  centroid along its normal, searched only in the voxels along that normal, the paper's N_i), and the
+  centroid along its normal, searched only in the voxels of its N_i), and the
   points of voxels never seen before are summed into a pending table;
 - at the end of the round, pending voxels with enough points within the strict range are
   initialised: normal = the eigenvector of the smallest eigenvalue of the covariance of the points
   within ``normal_radius_m`` of the voxel (a sphere of cells a quarter of the radius a side; the paper
   says the greatest eigenvalue; for a surface the normal is the direction of least spread; the radius
   must dwarf the depth noise), oriented towards the cameras; centroid = the mean of their points moved
-  onto the plane fitted to that neighbourhood; N_i = the voxels on the axis within +-h/2, kept
-  constant. Candidates on the axis of an existing voxel are claimed by it, and new voxels stacked on
-  the axis of a stronger one are suppressed (depth noise spreads a surface over several voxel layers),
-  so each surface patch is represented once. The round's frames are then run again through the rule
+  onto the plane fitted to that neighbourhood; N_i = the voxels along the axis within +-h/2 (or with
+  ``neighbours="cylinder"`` every voxel the cylinder passes through), kept constant. Candidates on
+  the axis of an existing voxel are claimed by it, and new voxels stacked on the axis of a stronger
+  one are suppressed (depth noise spreads a surface over several voxel layers), so each surface
+  patch is represented once. The round's frames are then run again through the rule
   for the new voxels only, and discarded.
 
 Centroids follow eq. 11, the running mean of the points their cylinder accepted. Per voxel the merge
@@ -34,7 +35,7 @@ from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -44,6 +45,8 @@ from cellscan.stages.merge.source import PosedFrame
 
 STAT_COLUMNS = 14
 MIN_NEIGHBOURHOOD = 30
+Neighbours = Literal["axis", "cylinder"]
+GATE_COLUMNS = 8  # centroid, normal and two unused columns: a voxel's gate in one 64-byte row
 # Cells of the neighbourhood table per normal radius: fine enough that the cells whose centres are
 # within the radius make a fair sphere.
 HOOD_CELLS_PER_RADIUS = 4
@@ -69,6 +72,11 @@ class CylinderSettings:
         bbox_min: Lower corner of the bounding box (base frame); points outside are dropped.
         bbox_max: Upper corner of the bounding box.
         threads: Frames processed in parallel.
+        neighbours: N_i, the voxels whose points are tried against voxel i: ``"axis"``, the paper's
+            voxels along its axis; ``"cylinder"``, every voxel its cylinder passes through. The
+            cylinder reaches beside the axis wherever the axis runs off a voxel's centre, so ``axis``
+            loses those points, unevenly along a slightly tilted axis (a small bias: 0.01 mm at D415
+            noise, 0.04 mm at sigma = 5 mm on part A); ``cylinder`` keeps them at 1.4x the time.
     """
 
     voxel_m: float = 0.002
@@ -85,6 +93,7 @@ class CylinderSettings:
     bbox_min: tuple[float, float, float] | None = None
     bbox_max: tuple[float, float, float] | None = None
     threads: int = 2
+    neighbours: Neighbours = "axis"
 
 
 @dataclass
@@ -161,10 +170,15 @@ class CylinderMerge:
         self.limits = np.array([settings.min_range_m, settings.max_range_m, *lo, *hi], dtype=np.float64)
         self.n_voxels = 0
         self.vkeys, self.vvals = _table(1 << 16)
-        self.akeys, self.aheads = _table(1 << 18)
-        self.link_next = np.full(1 << 17, k.EMPTY, np.int64)
-        self.link_voxel = np.full(1 << 17, k.EMPTY, np.int64)
+        # The axis table: each key -> its list of voxels whose cylinder passes through it. Entries are
+        # appended (list, voxel) and laid out list by list after each round's new voxels.
+        self.akeys, self.aids = _table(1 << 18)
+        self.n_lists = 0
+        self.entry_list = np.zeros(1 << 17, np.int64)
+        self.entry_voxel = np.zeros(1 << 17, np.int64)
         self.n_links = 0
+        self.list_start = np.zeros(1, np.int64)
+        self.list_voxel = np.zeros(0, np.int64)
         # Every point summed at initialisation time, in coarse cells a quarter of normal_radius_m a side,
         # kept so that a voxel initialised late still gets its normal from all the surface around it.
         self.factor = max(1, round(settings.normal_radius_m / (HOOD_CELLS_PER_RADIUS * settings.voxel_m)))
@@ -176,6 +190,7 @@ class CylinderMerge:
         self.centroid = np.zeros((0, 3))
         self.normal = np.zeros((0, 3))
         self.anchor = np.zeros((0, 3))
+        self.gate = np.zeros((0, GATE_COLUMNS))  # centroid and normal, one cache line a voxel
         self.active = np.zeros(0, np.bool_)
         self.sums = np.zeros((0, 6))
         self.threads = max(1, settings.threads)
@@ -251,12 +266,10 @@ class CylinderMerge:
             self.s.radius_m,
             self.s.height_m / 2,
             self.akeys,
-            self.aheads,
-            self.link_next,
-            self.link_voxel,
-            self.centroid,
-            self.normal,
-            self.anchor,
+            self.aids,
+            self.list_start,
+            self.list_voxel,
+            self.gate,
             self.active[: self.n_voxels],
             first_voxel,
             self.acc[slot],
@@ -291,11 +304,19 @@ class CylinderMerge:
         total = sum(acc[first : self.n_voxels] for acc in self.acc)
         if not isinstance(total, np.ndarray) or not len(total):
             return
-        sums = self.sums[first : self.n_voxels]
-        sums += total
-        seen = sums[:, 0] > 0
         block = slice(first, self.n_voxels)
+        # The kernel sums offsets from the gate centre c; the voxel's sums are kept from its anchor a.
+        shift = self.centroid[block] - self.anchor[block]
+        along = np.einsum("ij,ij->i", shift, self.normal[block])
+        count, s = total[:, 0], total[:, 4]
+        sums = self.sums[block]
+        sums[:, 0] += count
+        sums[:, 1:4] += total[:, 1:4] + count[:, None] * shift
+        sums[:, 4] += s + count * along
+        sums[:, 5] += total[:, 5] + 2.0 * along * s + count * along**2
+        seen = sums[:, 0] > 0
         self.centroid[block][seen] = self.anchor[block][seen] + sums[seen, 1:4] / sums[seen, 0:1]
+        self.gate[block, 0:3] = self.centroid[block]
         for acc in self.acc:
             acc[first : self.n_voxels] = 0.0
 
@@ -374,6 +395,7 @@ class CylinderMerge:
         block = slice(first, first + count)
         self.keys[block], self.centroid[block], self.anchor[block] = keys, centroid, centroid
         self.normal[block], self.active[block] = normal, True
+        self.gate[block, 0:3], self.gate[block, 3:6] = centroid, normal
         self.n_voxels = first + count
         k.insert_all(self.vkeys, self.vvals, keys, first)
         all_strength = np.zeros(self.n_voxels)
@@ -398,10 +420,29 @@ class CylinderMerge:
             self.active[: self.n_voxels],
             self.s.voxel_m,
             self.s.height_m / 2,
+            self.s.radius_m,
+            self.s.neighbours == "cylinder",
         )
-        self._reserve_links(self.n_links + len(akeys))
-        k.link_axis(akeys, owners, self.akeys, self.aheads, self.link_next, self.link_voxel, self.n_links)
-        self.n_links += len(akeys)
+        self._link(akeys, owners)
+
+    def _link(self, keys: np.ndarray, owners: np.ndarray) -> None:
+        """Add (key -> voxel) entries to the axis table and lay its lists out again."""
+        end = self.n_links + len(keys)
+        if end > len(self.entry_list):
+            size = max(end, 2 * len(self.entry_list))
+            self.entry_list, self.entry_voxel = _grown(self.entry_list, size), _grown(self.entry_voxel, size)
+        ids = self.entry_list[self.n_links : end]
+        done = 0
+        while True:
+            done, self.n_lists = k.register_keys(keys, self.akeys, self.aids, self.n_lists, ids, done)
+            if done == len(keys):
+                break
+            self.akeys, self.aids = _rehashed(self.akeys, self.aids, 2 * len(self.akeys))
+        self.entry_voxel[self.n_links : end] = owners
+        self.n_links = end
+        self.list_start, self.list_voxel = k.build_lists(
+            self.entry_list[:end], self.entry_voxel[:end], self.n_lists
+        )
 
     def _reserve(self, rows: int) -> None:
         if rows > len(self.keys):
@@ -409,19 +450,12 @@ class CylinderMerge:
             self.keys = _grown(self.keys, size)
             self.centroid, self.normal = _grown(self.centroid, size), _grown(self.normal, size)
             self.anchor, self.active = _grown(self.anchor, size), _grown(self.active, size, False)
+            self.gate = _grown(self.gate, size)
             self.sums = _grown(self.sums, size)
             self.acc = [_grown(acc, size) for acc in self.acc]
         filled = int(np.count_nonzero(self.vkeys != k.EMPTY))
         if 2 * (filled + rows - self.n_voxels) > len(self.vkeys):
             self.vkeys, self.vvals = _rehashed(self.vkeys, self.vvals, 4 * (filled + rows))
-
-    def _reserve_links(self, links: int) -> None:
-        if links > len(self.link_next):
-            size = max(links, 2 * len(self.link_next))
-            self.link_next = _grown(self.link_next, size, k.EMPTY)
-            self.link_voxel = _grown(self.link_voxel, size, k.EMPTY)
-        if 2 * links > len(self.akeys):
-            self.akeys, self.aheads = _rehashed(self.akeys, self.aheads, 4 * links)  # lists keep their heads
 
     # --- output ------------------------------------------------------------------------------
 

@@ -27,12 +27,24 @@ def pack(ix: int, iy: int, iz: int) -> np.int64:
     return np.int64(((ix + BIAS) & MASK) | (((iy + BIAS) & MASK) << 21) | (((iz + BIAS) & MASK) << 42))
 
 
+BLOCK_BITS = 2  # slots keep blocks of 4 x 4 x 4 voxels together
+
+
 @nb.njit(cache=True, inline="always")
 def slot_of(key: np.int64, mask: int) -> np.int64:
-    """Home slot of a key (a multiplicative hash spreads neighbouring voxels)."""
-    h = np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)
+    """Home slot of a key: a multiplicative hash of its block of 4^3 voxels, plus its place in the block.
+
+    Neighbouring pixels fall in neighbouring voxels, so keeping a block's 64 slots together makes their
+    probes hit the same cache lines instead of a random one each.
+    """
+    b = np.int64(BLOCK_BITS)
+    low = np.int64((1 << BLOCK_BITS) - 1)
+    local = (key & low) | (((key >> 21) & low) << b) | (((key >> 42) & low) << (2 * b))
+    block = (key >> b) & np.int64(0x7FFFF) | (((key >> (21 + b)) & np.int64(0x7FFFF)) << 19)
+    block |= ((key >> (42 + b)) & np.int64(0x7FFFF)) << 38
+    h = np.uint64(block) * np.uint64(0x9E3779B97F4A7C15)
     # Back to int64 at once: numba promotes uint64 mixed with int64 to float64.
-    return np.int64((h >> np.uint64(29)) & np.uint64(mask))
+    return np.int64(((h >> np.uint64(29)) + np.uint64(local)) & np.uint64(mask))
 
 
 @nb.njit(cache=True)
@@ -66,14 +78,14 @@ def insert(table_keys: np.ndarray, table_vals: np.ndarray, key: np.int64, value:
 
 
 @nb.njit(cache=True, inline="always")
-def _voxel_in_view(centroid: np.ndarray, j: int | np.int64, pose: np.ndarray, limits: np.ndarray) -> bool:
+def _voxel_in_view(gate: np.ndarray, j: int | np.int64, pose: np.ndarray, limits: np.ndarray) -> bool:
     """Whether voxel j's centroid is in the acceptable range of this camera and in the bounding box.
 
     The range is judged on where the surface is, not on each noisy sample: cutting samples at the
     range limits would keep only one tail of the noise there and bias those surfaces by a sizeable
     part of sigma (0.6 mm at sigma = 5 mm).
     """
-    c0, c1, c2 = centroid[j, 0], centroid[j, 1], centroid[j, 2]
+    c0, c1, c2 = gate[j, 0], gate[j, 1], gate[j, 2]
     zj = (c0 - pose[0, 3]) * pose[0, 2] + (c1 - pose[1, 3]) * pose[1, 2] + (c2 - pose[2, 3]) * pose[2, 2]
     return bool(
         limits[0] <= zj <= limits[1]
@@ -94,12 +106,10 @@ def accumulate_frame(
     radius: float,
     half_height: float,
     axis_keys: np.ndarray,
-    axis_heads: np.ndarray,
-    link_next: np.ndarray,
-    link_voxel: np.ndarray,
-    centroid: np.ndarray,
-    normal: np.ndarray,
-    anchor: np.ndarray,
+    axis_ids: np.ndarray,
+    list_start: np.ndarray,
+    list_voxel: np.ndarray,
+    gate: np.ndarray,
     active: np.ndarray,
     first_voxel: int,
     acc: np.ndarray,
@@ -124,16 +134,17 @@ def accumulate_frame(
         voxel: Voxel edge, m.
         radius: Cylinder radius r.
         half_height: Half the cylinder height, h / 2.
-        axis_keys: Hash keys of the axis table (voxel key -> head of its list of voxels).
-        axis_heads: Hash values of the axis table.
-        link_next: Next link of each list entry (-1 ends a list).
-        link_voxel: Voxel of each list entry.
-        centroid: (V, 3) voxel centroids (fixed during a round: they are the gate centres).
-        normal: (V, 3) voxel normals.
-        anchor: (V, 3) voxel anchors (sums are kept relative to them for precision).
+        axis_keys: Hash keys of the axis table (voxel key -> its list of voxels).
+        axis_ids: Hash values of the axis table: the key's list number.
+        list_start: (K + 1,) where each list starts in ``list_voxel`` (the lists are contiguous, so
+            a point's candidates load together instead of one pointer after another).
+        list_voxel: The voxels of each list: those whose cylinder passes through the key's voxel.
+        gate: (V, 8) each voxel's cylinder: centroid (3), normal (3), two unused columns (one cache
+            line a row). The centroids are fixed during a round: they are the gate centres.
         active: (V,) voxel is kept (not suppressed), one entry per voxel so far.
         first_voxel: Only voxels with an id at least this are updated.
-        acc: (V, 6) accumulators: count, sum(x - a) (3), sum(s), sum(s^2), s = (x - a) . n.
+        acc: (V, 6) accumulators: count, sum(x - c) (3), sum(s), sum(s^2), s = (x - c) . n, relative
+            to the gate centre c (the caller moves them to the voxel's anchor).
         voxel_keys: Hash keys of the voxel table (key -> voxel id).
         voxel_vals: Hash values of the voxel table.
         pend_keys: Hash keys of the pending table (keys of voxels not yet initialised).
@@ -154,9 +165,10 @@ def accumulate_frame(
     inv = 1.0 / voxel
     cam = pose[:3, 3]
     m = half_height
+    last_key, lo, hi, known, row = EMPTY, 0, 0, True, EMPTY
     view = np.zeros(active.shape[0], np.bool_)  # this camera sees voxel j in range
     for j in range(first_voxel, active.shape[0]):
-        view[j] = active[j] and _voxel_in_view(centroid, j, pose, limits)
+        view[j] = active[j] and _voxel_in_view(gate, j, pose, limits)
     for v in range(height):
         for u in range(width):
             z = depth[v, u] * scale
@@ -192,39 +204,44 @@ def accumulate_frame(
             iy = int(np.floor(x1 * inv))
             iz = int(np.floor(x2 * inv))
             key = pack(ix, iy, iz)
-            link = lookup(axis_keys, axis_heads, key)
+            if key != last_key:
+                # Neighbouring pixels mostly fall in the same voxel: probe the tables once per run of them.
+                last_key = key
+                kid = lookup(axis_keys, axis_ids, key)
+                lo = hi = 0
+                if kid != EMPTY:
+                    lo, hi = list_start[kid], list_start[kid + 1]
+                known = not collect_pending or lookup(voxel_keys, voxel_vals, key) != EMPTY
+                row = EMPTY
             hit = False
-            while link != EMPTY:
-                j = link_voxel[link]
-                link = link_next[link]
+            for e in range(lo, hi):
+                j = list_voxel[e]
                 if j < first_voxel or not view[j]:
                     continue
-                d0 = x0 - centroid[j, 0]
-                d1 = x1 - centroid[j, 1]
-                d2 = x2 - centroid[j, 2]
-                s = d0 * normal[j, 0] + d1 * normal[j, 1] + d2 * normal[j, 2]
+                g = gate[j]
+                d0 = x0 - g[0]
+                d1 = x1 - g[1]
+                d2 = x2 - g[2]
+                s = d0 * g[3] + d1 * g[4] + d2 * g[5]
                 if abs(s) > half_height or d0 * d0 + d1 * d1 + d2 * d2 - s * s > r2:
                     continue
-                a0 = x0 - anchor[j, 0]
-                a1 = x1 - anchor[j, 1]
-                a2 = x2 - anchor[j, 2]
-                sa = a0 * normal[j, 0] + a1 * normal[j, 1] + a2 * normal[j, 2]
                 acc[j, 0] += 1.0
-                acc[j, 1] += a0
-                acc[j, 2] += a1
-                acc[j, 3] += a2
-                acc[j, 4] += sa
-                acc[j, 5] += sa * sa
+                acc[j, 1] += d0
+                acc[j, 2] += d1
+                acc[j, 3] += d2
+                acc[j, 4] += s
+                acc[j, 5] += s * s
                 hit = True
             if hit:
                 used += 1
-            if not collect_pending or lookup(voxel_keys, voxel_vals, key) != EMPTY:
+            if known:
                 continue
             if 2 * (n_pend + 1) > pend_keys.shape[0] or n_pend >= pend_stats.shape[0]:
                 continue  # table full: the caller grows it and these points are seen again next round
-            row = insert(pend_keys, pend_vals, key, np.int64(n_pend))
-            if row == n_pend:
-                n_pend += 1
+            if row == EMPTY:
+                row = insert(pend_keys, pend_vals, key, np.int64(n_pend))
+                if row == n_pend:
+                    n_pend += 1
             q0 = x0 - ix * voxel
             q1 = x1 - iy * voxel
             q2 = x2 - iz * voxel
@@ -462,28 +479,99 @@ def claim_all(table_keys: np.ndarray, table_vals: np.ndarray, keys: np.ndarray) 
         insert(table_keys, table_vals, keys[i], CLAIMED)
 
 
+@nb.njit(cache=True, inline="always")
+def _cylinder_capacity(voxel: float, radius: float, half_height: float) -> int:
+    """The most keys ``_cylinder_keys`` lists before removing repeats."""
+    steps = int(np.ceil(half_height / (0.25 * voxel)))
+    span = int(2.0 * (radius + 0.5 * half_height / steps) / voxel) + 2  # voxels a step's box spans
+    return (2 * steps + 1) * span**3
+
+
+@nb.njit(cache=True)
+def _cylinder_keys(
+    centroid: np.ndarray,
+    normal: np.ndarray,
+    i: int | np.int64,
+    voxel: float,
+    radius: float,
+    half_height: float,
+    out: np.ndarray,
+) -> int:
+    """Fill ``out`` with the sorted keys of every voxel voxel i's cylinder can reach; return how many.
+
+    The cylinder is swept in quarter-voxel steps along its axis; at each step the box around the disk
+    (radius r across the normal: r * sqrt(1 - n_c^2) along axis c), widened by half a step's travel,
+    bounds the cylinder between its neighbouring steps, and every voxel in the box is listed. It is
+    a superset (the kernel still tests each point against the cylinder), never a subset.
+    """
+    inv = 1.0 / voxel
+    steps = int(np.ceil(half_height / (0.25 * voxel)))
+    step = half_height / steps
+    n = 0
+    lo = np.empty(3, np.int64)
+    hi = np.empty(3, np.int64)
+    for k in range(-steps, steps + 1):
+        t = k * step
+        for c in range(3):
+            nc = normal[i, c]
+            reach = radius * np.sqrt(max(0.0, 1.0 - nc * nc)) + 0.5 * step * abs(nc)
+            a = centroid[i, c] + t * nc
+            lo[c] = int(np.floor((a - reach) * inv))
+            hi[c] = int(np.floor((a + reach) * inv))
+        for ix in range(lo[0], hi[0] + 1):
+            for iy in range(lo[1], hi[1] + 1):
+                for iz in range(lo[2], hi[2] + 1):
+                    out[n] = pack(ix, iy, iz)
+                    n += 1
+    ordered = np.sort(out[:n])
+    m = 0
+    for e in range(n):
+        if m == 0 or ordered[e] != out[m - 1]:
+            out[m] = ordered[e]
+            m += 1
+    return m
+
+
 @nb.njit(cache=True)
 def axis_entries(
-    first: int, centroid: np.ndarray, normal: np.ndarray, active: np.ndarray, voxel: float, half_height: float
+    first: int,
+    centroid: np.ndarray,
+    normal: np.ndarray,
+    active: np.ndarray,
+    voxel: float,
+    half_height: float,
+    radius: float,
+    whole_cylinder: bool,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The keys along each new active voxel's axis within +-h/2 (the paper's neighbour set N_i).
+    """The keys of each new active voxel's N_i: the voxels along its axis, or its whole cylinder's.
+
+    The paper's N_i holds the voxels along the axis; the cylinder (radius r) also reaches into the
+    voxels beside them wherever the axis runs off a voxel's centre. Leaving those out loses the
+    points there, and for an axis a little off the grid's directions the loss changes along the
+    axis, which moves the centroid towards one side of the noise.
 
     Returns:
-        (keys, voxel ids), one row per distinct key on each axis.
+        (keys, voxel ids), one row per distinct key of each N_i.
     """
-    steps = int(np.ceil(half_height / (0.5 * voxel)))
+    per = _cylinder_capacity(voxel, radius, half_height)
     count = 0
     for i in range(first, centroid.shape[0]):
         if active[i]:
-            count += 2 * steps + 1
+            count += per
     keys = np.empty(count, np.int64)
     owners = np.empty(count, np.int64)
     n = 0
-    buf = np.empty(2 * steps + 1, np.int64)
+    buf = np.empty(per, np.int64)
     for i in range(first, centroid.shape[0]):
         if not active[i]:
             continue
-        for m in range(_axis_keys(centroid, normal, i, voxel, buf)):
+        if whole_cylinder:
+            listed = _cylinder_keys(centroid, normal, i, voxel, radius, half_height, buf)
+        else:
+            listed = _axis_keys(
+                centroid, normal, i, voxel, buf[: 2 * int(np.ceil(half_height / (0.5 * voxel))) + 1]
+            )
+        for m in range(listed):
             keys[n] = buf[m]
             owners[n] = i
             n += 1
@@ -491,30 +579,47 @@ def axis_entries(
 
 
 @nb.njit(cache=True)
-def link_axis(
-    keys: np.ndarray,
-    owners: np.ndarray,
-    axis_keys: np.ndarray,
-    axis_heads: np.ndarray,
-    link_next: np.ndarray,
-    link_voxel: np.ndarray,
-    start: int,
-) -> None:
-    """Prepend (key -> voxel) entries to the axis table's lists, from link slot ``start`` on."""
-    for e in range(keys.shape[0]):
-        slot = start + e
-        link_voxel[slot] = owners[e]
-        head = insert(axis_keys, axis_heads, keys[e], np.int64(slot))
-        if head != slot:
-            # Key already has a list: make this entry its new head.
-            mask = axis_keys.shape[0] - 1
-            s = slot_of(keys[e], mask)
-            while axis_keys[s] != keys[e]:
-                s = (s + 1) & mask
-            link_next[slot] = axis_heads[s]
-            axis_heads[s] = slot
-        else:
-            link_next[slot] = EMPTY
+def register_keys(
+    keys: np.ndarray, table_keys: np.ndarray, table_ids: np.ndarray, n_keys: int, ids: np.ndarray, start: int
+) -> tuple[int, int]:
+    """Give keys[e] their list number in ``ids[e]`` (a new key gets the next), from ``start`` on.
+
+    Stops before the table passes half full, so the caller can grow it and go on.
+
+    Returns:
+        (entries done, keys in the table).
+    """
+    for e in range(start, keys.shape[0]):
+        if 2 * (n_keys + 1) > table_keys.shape[0]:
+            return e, n_keys
+        kid = insert(table_keys, table_ids, keys[e], np.int64(n_keys))
+        if kid == n_keys:
+            n_keys += 1
+        ids[e] = kid
+    return keys.shape[0], n_keys
+
+
+@nb.njit(cache=True)
+def build_lists(
+    entry_list: np.ndarray, entry_voxel: np.ndarray, n_lists: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Lay the (list, voxel) entries out list by list (a counting sort; entries keep their order).
+
+    Returns:
+        (start, voxels): list i holds voxels[start[i]:start[i + 1]].
+    """
+    start = np.zeros(n_lists + 1, np.int64)
+    for e in range(entry_list.shape[0]):
+        start[entry_list[e] + 1] += 1
+    for i in range(n_lists):
+        start[i + 1] += start[i]
+    fill = start[:-1].copy()
+    voxels = np.empty(entry_list.shape[0], np.int64)
+    for e in range(entry_list.shape[0]):
+        i = entry_list[e]
+        voxels[fill[i]] = entry_voxel[e]
+        fill[i] += 1
+    return start, voxels
 
 
 @nb.njit(cache=True)

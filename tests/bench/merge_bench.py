@@ -16,6 +16,7 @@ Run: ``make bench`` (or ``python -m tests.bench.merge_bench --out FILE``).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -28,7 +29,8 @@ from typing import Any
 import numpy as np
 
 BENCH_DIR = Path(__file__).resolve().parents[2] / "bench" / "work"
-METHODS = ("cylinder", "tsdf", "tsdf_range", "append", "append_range")
+# cylinder_full: the cylinder merge with neighbours="cylinder" (N_i = every voxel the cylinder reaches).
+METHODS = ("cylinder", "cylinder_full", "tsdf", "tsdf_range", "append", "append_range")
 
 
 def scan(scene: str, noise: str, width: int, height: int, frames: int) -> Path:
@@ -71,6 +73,8 @@ def merged(ws: Path, method: str, noise: str) -> tuple[Any, float]:
         options = baselines.BaselineSettings(voxel_m=cyl.voxel_m, tsdf_trunc_m=0.015)
         cloud = baselines.tsdf(ingest_frames(ws / "ingest"), camera, options)
     else:
+        if method == "cylinder_full":
+            method, cyl = "cylinder", dataclasses.replace(cyl, neighbours="cylinder")
         settings = MergeSettings(method, cyl)  # type: ignore[arg-type]
         return merge_frames(ingest_frames(ws / "ingest"), camera, settings), time.perf_counter() - t0
     return cloud, time.perf_counter() - t0
@@ -109,7 +113,7 @@ def accuracy_rows(frames: int) -> list[dict[str, Any]]:
                     "coverage": round(evaluate.coverage(cloud.points, observable), 4),
                     "fps": round(frames / seconds, 1),
                 }
-                if method == "cylinder":
+                if method.startswith("cylinder"):
                     row.update(honesty(cloud, mesh))
                 rows.append(row)
                 print(json.dumps(row), file=sys.stderr)
@@ -159,7 +163,9 @@ if method == "tsdf_range":
     cloud = baselines.tsdf(frames(), camera, baselines.BaselineSettings(), range_filter=True)
     n = cloud.frames
 else:
-    cloud = merge_frames(frames(), camera, MergeSettings(method))
+    neighbours = "cylinder" if method == "cylinder_full" else "axis"
+    settings = MergeSettings(method.removesuffix("_full"), CylinderSettings(neighbours=neighbours))
+    cloud = merge_frames(frames(), camera, settings)
     n = cloud.counts["frames"]
 dt = time.perf_counter() - t0
 print(n, dt, int(open('/proc/self/status').read().split('VmHWM:')[1].split()[0]), len(cloud.points))
@@ -189,9 +195,10 @@ def speed_rows(frames: int) -> list[dict[str, Any]]:
     for width, height in ((848, 480), (1280, 720)):
         ws = scan("part_a", "d415", width, height, frames)
         result: dict[str, Any] = {"resolution": f"{width}x{height}", "frames": frames}
-        for method in ("cylinder", "tsdf", "tsdf_range"):
+        for method in ("cylinder", "cylinder_full", "tsdf", "tsdf_range"):
             result[method] = child(ws, method)
         result["cylinder_over_tsdf"] = round(result["cylinder"]["fps"] / result["tsdf"]["fps"], 2)
+        result["cylinder_full_over_tsdf"] = round(result["cylinder_full"]["fps"] / result["tsdf"]["fps"], 2)
         result["cylinder_over_tsdf_range"] = round(result["cylinder"]["fps"] / result["tsdf_range"]["fps"], 2)
         rows.append(result)
         print(json.dumps(result), file=sys.stderr)
