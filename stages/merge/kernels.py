@@ -223,15 +223,17 @@ def accumulate_frame(
                 d1 = x1 - g[1]
                 d2 = x2 - g[2]
                 s = d0 * g[3] + d1 * g[4] + d2 * g[5]
-                if abs(s) > half_height or d0 * d0 + d1 * d1 + d2 * d2 - s * s > r2:
-                    continue
-                acc[j, 0] += 1.0
-                acc[j, 1] += d0
-                acc[j, 2] += d1
-                acc[j, 3] += d2
-                acc[j, 4] += s
-                acc[j, 5] += s * s
-                hit = True
+                # Branch-free: beside the axis a point is in or out of a neighbour's cylinder at random,
+                # where a branch mispredicts; adding zeros leaves the sums bit for bit the same.
+                w = np.float64((abs(s) <= half_height) & (d0 * d0 + d1 * d1 + d2 * d2 - s * s <= r2))
+                a = acc[j]
+                a[0] += w
+                a[1] += w * d0
+                a[2] += w * d1
+                a[3] += w * d2
+                a[4] += w * s
+                a[5] += w * s * s
+                hit |= bool(w > 0.0)
             if hit:
                 used += 1
             if known:
