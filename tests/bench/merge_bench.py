@@ -189,14 +189,30 @@ def child(ws: Path, method: str, repeat: int = 1) -> dict[str, float]:
     }
 
 
+SPEED_METHODS = ("cylinder", "cylinder_full", "tsdf", "tsdf_range")
+SPEED_RUNS = 3  # this shared machine's speed drifts by 20-30 % within minutes: median of interleaved runs
+
+
 def speed_rows(frames: int) -> list[dict[str, Any]]:
-    """Frames per second of the cylinder merge and TSDF on the same frames, two resolutions."""
+    """Frames per second of the cylinder merge and TSDF on the same frames, two resolutions.
+
+    Each method runs SPEED_RUNS times, the methods interleaved so that a slow spell of the machine
+    hits them all; the row holds the run with the median fps and every run's fps.
+    """
     rows = []
     for width, height in ((848, 480), (1280, 720)):
         ws = scan("part_a", "d415", width, height, frames)
         result: dict[str, Any] = {"resolution": f"{width}x{height}", "frames": frames}
-        for method in ("cylinder", "cylinder_full", "tsdf", "tsdf_range"):
-            result[method] = child(ws, method)
+        runs: dict[str, list[dict[str, float]]] = {m: [] for m in SPEED_METHODS}
+        for _ in range(SPEED_RUNS):
+            for method in SPEED_METHODS:
+                runs[method].append(child(ws, method))
+        for method, each in runs.items():
+            ordered = sorted(each, key=lambda r: r["fps"])
+            result[method] = {**ordered[len(ordered) // 2], "fps_runs": [r["fps"] for r in each]}
+        # The same frames fed 9 times (as the memory rows): once the surface has its voxels, a round
+        # that adds none is not run again. An optimistic figure for a long scan of new surface.
+        result["cylinder_2700_frames"] = child(ws, "cylinder", 9)
         result["cylinder_over_tsdf"] = round(result["cylinder"]["fps"] / result["tsdf"]["fps"], 2)
         result["cylinder_full_over_tsdf"] = round(result["cylinder_full"]["fps"] / result["tsdf"]["fps"], 2)
         result["cylinder_over_tsdf_range"] = round(result["cylinder"]["fps"] / result["tsdf_range"]["fps"], 2)
