@@ -83,7 +83,7 @@ def settings_from(opts: dict[str, Any]) -> MergeSettings:
 @click.option(
     "--neighbours",
     type=click.Choice(["axis", "cylinder"]),
-    help="N_i: the voxels on a voxel's axis (paper) or all its cylinder reaches (exact, 1.4x time) [axis].",
+    help="N_i: the voxels on a voxel's axis (paper) or all its cylinder reaches (exact, slower) [axis].",
 )
 @click.option(
     "--follow",

@@ -76,7 +76,7 @@ class CylinderSettings:
             voxels along its axis; ``"cylinder"``, every voxel its cylinder passes through. The
             cylinder reaches beside the axis wherever the axis runs off a voxel's centre, so ``axis``
             loses those points, unevenly along a slightly tilted axis (a small bias: 0.01 mm at D415
-            noise, 0.04 mm at sigma = 5 mm on part A); ``cylinder`` keeps them at 1.4x the time.
+            noise, 0.04 mm at sigma = 5 mm on part A); ``cylinder`` keeps them at 1.3-1.5x the time.
     """
 
     voxel_m: float = 0.002
