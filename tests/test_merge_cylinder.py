@@ -106,9 +106,10 @@ def test_cylinder_gate_at_half_height(offset_mm: float, accepted: bool) -> None:
 @pytest.mark.parametrize("tilt_deg", [0.0, 3.0, 20.0, 60.0])
 def test_every_point_in_a_cylinder_is_tried_against_its_voxel(tilt_deg: float) -> None:
     # With neighbours="cylinder". Points are tried only against the voxels listed under their own
-    # voxel's key. The axis alone (the paper's N_i, the default) is not enough: the 1 mm cylinder reaches into the voxels beside it wherever the axis runs off a
-    # voxel's centre, and for an axis a little off the grid that loss changes along the axis, which
-    # biases the centroid towards one side of the noise.
+    # voxel's key. The axis alone (the paper's N_i, the default) is not enough: the 1 mm cylinder
+    # reaches into the voxels beside it wherever the axis runs off a voxel's centre, and for an axis
+    # a little off the grid that loss changes along the axis, which biases the centroid towards one
+    # side of the noise.
     rng = np.random.default_rng(int(tilt_deg))
     voxel, radius, half = 0.002, 0.001, 0.010
     count = 50

@@ -187,8 +187,6 @@ class CylinderMerge:
         self.hood = np.zeros((1 << 14, STAT_COLUMNS))
         self.n_hood = 0
         self.keys = np.zeros(0, np.int64)
-        self.centroid = np.zeros((0, 3))
-        self.normal = np.zeros((0, 3))
         self.anchor = np.zeros((0, 3))
         self.gate = np.zeros((0, GATE_COLUMNS))  # centroid and normal, one cache line a voxel
         self.active = np.zeros(0, np.bool_)
@@ -200,6 +198,16 @@ class CylinderMerge:
         self.round_start: int | None = None
         self.counts = {"frames": 0, "rounds": 0, "points_in_range": 0, "points_used": 0, "suppressed": 0}
         self.pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+
+    @property
+    def centroid(self) -> np.ndarray:
+        """(V, 3) voxel centroids: a view of the gate rows."""
+        return self.gate[:, 0:3]
+
+    @property
+    def normal(self) -> np.ndarray:
+        """(V, 3) voxel normals: a view of the gate rows."""
+        return self.gate[:, 3:6]
 
     # --- streaming ----------------------------------------------------------------------------
 
@@ -316,7 +324,6 @@ class CylinderMerge:
         sums[:, 5] += total[:, 5] + 2.0 * along * s + count * along**2
         seen = sums[:, 0] > 0
         self.centroid[block][seen] = self.anchor[block][seen] + sums[seen, 1:4] / sums[seen, 0:1]
-        self.gate[block, 0:3] = self.centroid[block]
         for acc in self.acc:
             acc[first : self.n_voxels] = 0.0
 
@@ -395,7 +402,6 @@ class CylinderMerge:
         block = slice(first, first + count)
         self.keys[block], self.centroid[block], self.anchor[block] = keys, centroid, centroid
         self.normal[block], self.active[block] = normal, True
-        self.gate[block, 0:3], self.gate[block, 3:6] = centroid, normal
         self.n_voxels = first + count
         k.insert_all(self.vkeys, self.vvals, keys, first)
         all_strength = np.zeros(self.n_voxels)
@@ -448,7 +454,6 @@ class CylinderMerge:
         if rows > len(self.keys):
             size = max(rows, 2 * len(self.keys), 1024)
             self.keys = _grown(self.keys, size)
-            self.centroid, self.normal = _grown(self.centroid, size), _grown(self.normal, size)
             self.anchor, self.active = _grown(self.anchor, size), _grown(self.active, size, False)
             self.gate = _grown(self.gate, size)
             self.sums = _grown(self.sums, size)
