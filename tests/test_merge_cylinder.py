@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -207,6 +208,56 @@ def test_an_oblique_view_of_a_plane_is_not_biased() -> None:
     normalised = np.abs(z) * np.sqrt(cloud.n[near]) / (sigma * np.cos(np.radians(tilt)))
     assert np.median(normalised) == pytest.approx(0.674, abs=0.1)
     assert np.median(cloud.normals[near, 2]) > 0.9998
+
+
+PAPER_SIGMA = 0.005  # the paper's conservative D415 noise: large enough to show sigma^2 biases
+
+
+def paper_noise(frames: list[PosedFrame], **settings: object) -> CylinderMerge:
+    """The merge of frames at sigma = 5 mm with the neighbourhood such noise needs."""
+    return run(frames, buffer_s=0.5, normal_radius_m=0.016, **settings)
+
+
+def test_a_plane_seen_head_on_is_not_pulled_towards_the_camera() -> None:
+    # A camera's rays thin out as 1 / z^2: a cylinder catches more of the points that noise moved
+    # towards the camera, +2 sigma^2 / z = +0.14 mm at 0.35 m. The density weights take that out.
+    cloud = paper_noise(plane_frames(60, PAPER_SIGMA)).finish()
+    near = central(cloud.points) & (cloud.n > 30)
+    assert near.sum() > 1000
+    assert abs(float(np.mean(cloud.points[near, 2]))) < 0.05e-3  # unweighted: +0.11 mm
+
+
+def test_the_image_border_does_not_bias_a_plane() -> None:
+    # Noise moves points along their rays, sideways to a cylinder near the border: without the test
+    # that the whole cylinder is in view, it gets the points pushed in from one side only (-1.7 mm).
+    cloud = paper_noise(plane_frames(60, PAPER_SIGMA, jitter_m=0.001)).finish()
+    x_edge = 0.35 * CAMERA.rays[:, -1, 0].min()
+    y_edge = 0.35 * CAMERA.rays[-1, :, 1].min()
+    border = (np.abs(cloud.points[:, 0]) > x_edge - 0.01) | (np.abs(cloud.points[:, 1]) > y_edge - 0.01)
+    border &= cloud.n > 10
+    assert border.sum() > 500
+    assert abs(float(np.mean(cloud.points[border, 2]))) < 0.3e-3
+
+
+def test_frames_that_see_a_surface_beyond_the_range_do_not_bias_its_start() -> None:
+    # Every other frame sees the plane 5 mm beyond the far limit: its samples reach the cut at the limit
+    # widened by h / 2 only on their near side, which pulled new voxels' starts by +0.67 mm (and the
+    # centroids by +0.18 mm). A sample goes into a new voxel's sums only where its neighbourhood's
+    # depth, the surface's rather than its own, is in range.
+    inside = plane_frames(40, PAPER_SIGMA, offset_m=-0.090, seed=1)  # 0.44 m away
+    beyond = plane_frames(40, PAPER_SIGMA, offset_m=-0.105, seed=2)  # 0.455 m away
+    frames = []
+    for i, (seen, past) in enumerate(zip(inside, beyond, strict=True)):
+        past.base_T_camera[2, 3] += 0.015  # the same plane, z = -0.09, from 15 mm higher
+        frames.append(dataclasses.replace(seen, index=2 * i, stamp_ns=2 * i * FPS_NS))
+        frames.append(dataclasses.replace(past, index=2 * i + 1, stamp_ns=(2 * i + 1) * FPS_NS))
+    merger = paper_noise(frames)
+    cloud = merger.finish()
+    near = central(cloud.points) & (cloud.n > 30)
+    assert near.sum() > 1000
+    assert abs(float(np.mean(cloud.points[near, 2])) + 0.09) < 0.05e-3
+    starts = merger.anchor[: merger.n_voxels][merger.active[: merger.n_voxels]]
+    assert abs(float(np.mean(starts[central(starts), 2])) + 0.09) < 0.15e-3
 
 
 def test_memory_holds_one_round_of_frames() -> None:

@@ -24,8 +24,15 @@ of frames (5 s) make up the live buffer:
   patch is represented once. The round's frames are then run again through the rule
   for the new voxels only, and discarded.
 
-Centroids follow eq. 11, the running mean of the points their cylinder accepted. Per voxel the merge
-keeps n (points accepted), the spread sigma of their offsets along the normal, and the predicted
+Depth noise moves points along their rays, and three corrections keep that from biasing a voxel:
+each point is weighted by (z / z_c)^2 (a_c / a)^2, which undoes how unevenly a cylinder catches the
+near and far side of the noise (the rays' 1 / z^2 density and their slope a along the normal); a
+noisy voxel takes a frame only if its whole cylinder is in the image and unoccluded there; and a new
+voxel's start takes a point only where the surface, not the point, is in range, and is fitted again
+to a cylinder of points along the normal where a sphere's lean towards its centre would show.
+
+Centroids follow eq. 11, the (weighted) running mean of the points their cylinder accepted. Per voxel
+the merge keeps n (points accepted), the spread sigma of their offsets along the normal, and the predicted
 uncertainty dz_o = 0.68 sigma / sqrt(n) + omega (eq. 15) and a 95 % bound 1.96 sigma / sqrt(n) + omega,
 sigma being the camera's sigma when given, else the observed spread. Memory holds one round of depth
 frames and the voxel state, never the recording.
@@ -44,9 +51,14 @@ from cellscan.stages.merge import kernels as k
 from cellscan.stages.merge.source import PosedFrame
 
 STAT_COLUMNS = 14
+ACC_COLUMNS = 7  # count, then weighted: weight, offsets (3), along the normal, its square
 MIN_NEIGHBOURHOOD = 30
+# A voxel is noisy when its points' spread along the normal exceeds this share of the cylinder radius:
+# then noise moves points sideways across the cylinder, and the tests of its one-sided effects count.
+NOISY = 1.0
+MIN_SPREAD_POINTS = 10  # points a voxel's own spread needs to decide whether it is noisy
 Neighbours = Literal["axis", "cylinder"]
-GATE_COLUMNS = 8  # centroid, normal and two unused columns: a voxel's gate in one 64-byte row
+GATE_COLUMNS = 8  # centroid, normal, noisy and an unused column: a voxel's gate in one 64-byte row
 # Cells of the neighbourhood table per normal radius: fine enough that the cells whose centres are
 # within the radius make a fair sphere.
 HOOD_CELLS_PER_RADIUS = 4
@@ -76,7 +88,7 @@ class CylinderSettings:
             voxels along its axis; ``"cylinder"``, every voxel its cylinder passes through. The
             cylinder reaches beside the axis wherever the axis runs off a voxel's centre, so ``axis``
             loses those points, unevenly along a slightly tilted axis (a small bias: 0.01 mm at D415
-            noise, 0.04 mm at sigma = 5 mm on part A); ``cylinder`` keeps them at 1.3-1.5x the time.
+            noise, 0.04 mm at sigma = 5 mm on part A); ``cylinder`` keeps them at 1.5x the time.
     """
 
     voxel_m: float = 0.002
@@ -167,7 +179,13 @@ class CylinderMerge:
         self.rays = np.ascontiguousarray(camera.rays, dtype=np.float64)
         lo = settings.bbox_min or (-np.inf,) * 3
         hi = settings.bbox_max or (np.inf,) * 3
-        self.limits = np.array([settings.min_range_m, settings.max_range_m, *lo, *hi], dtype=np.float64)
+        rays = self.rays
+        # The image's extent in x/z and y/z, and the pinhole that finds a point's pixel (to probe it).
+        image = (rays[:, 0, 0].max(), rays[:, -1, 0].min(), rays[0, :, 1].max(), rays[-1, :, 1].min())
+        pinhole = (camera.fx, camera.fy, camera.cx, camera.cy)
+        self.limits = np.array(
+            [settings.min_range_m, settings.max_range_m, *lo, *hi, *image, *pinhole], dtype=np.float64
+        )
         self.n_voxels = 0
         self.vkeys, self.vvals = _table(1 << 16)
         # The axis table: each key -> its list of voxels whose cylinder passes through it. Entries are
@@ -190,9 +208,9 @@ class CylinderMerge:
         self.anchor = np.zeros((0, 3))
         self.gate = np.zeros((0, GATE_COLUMNS))  # centroid and normal, one cache line a voxel
         self.active = np.zeros(0, np.bool_)
-        self.sums = np.zeros((0, 6))
+        self.sums = np.zeros((0, ACC_COLUMNS))
         self.threads = max(1, settings.threads)
-        self.acc = [np.zeros((0, 6)) for _ in range(self.threads)]
+        self.acc = [np.zeros((0, ACC_COLUMNS)) for _ in range(self.threads)]
         self.pending = [_Pending(1 << 16) for _ in range(self.threads)]
         self.buffer: list[PosedFrame] = []
         self.round_start: int | None = None
@@ -316,14 +334,21 @@ class CylinderMerge:
         # The kernel sums offsets from the gate centre c; the voxel's sums are kept from its anchor a.
         shift = self.centroid[block] - self.anchor[block]
         along = np.einsum("ij,ij->i", shift, self.normal[block])
-        count, s = total[:, 0], total[:, 4]
+        weight, s = total[:, 1], total[:, 5]
         sums = self.sums[block]
-        sums[:, 0] += count
-        sums[:, 1:4] += total[:, 1:4] + count[:, None] * shift
-        sums[:, 4] += s + count * along
-        sums[:, 5] += total[:, 5] + 2.0 * along * s + count * along**2
-        seen = sums[:, 0] > 0
-        self.centroid[block][seen] = self.anchor[block][seen] + sums[seen, 1:4] / sums[seen, 0:1]
+        sums[:, 0] += total[:, 0]
+        sums[:, 1] += weight
+        sums[:, 2:5] += total[:, 2:5] + weight[:, None] * shift
+        sums[:, 5] += s + weight * along
+        sums[:, 6] += total[:, 6] + 2.0 * along * s + weight * along**2
+        seen = sums[:, 1] > 0
+        self.centroid[block][seen] = self.anchor[block][seen] + sums[seen, 2:5] / sums[seen, 1:2]
+        # Once enough points are in, their own spread says whether the voxel is noisy: the start's
+        # guess came from a whole neighbourhood, whose spread also holds curvature and edges.
+        known = np.flatnonzero(sums[:, 0] >= MIN_SPREAD_POINTS)
+        mean = sums[known, 5] / sums[known, 1]
+        spread2 = sums[known, 6] / sums[known, 1] - mean**2
+        self.gate[first + known, k.NOISY_COLUMN] = spread2 > (NOISY * self.s.radius_m) ** 2
         for acc in self.acc:
             acc[first : self.n_voxels] = 0.0
 
@@ -341,30 +366,23 @@ class CylinderMerge:
         if not len(keys):
             return
         self._remember(keys, stats)
-        hood = k.neighbourhood_stats(
-            keys,
-            self.hood,
-            self.hkeys,
-            self.hvals,
-            self.s.voxel_m,
-            self.factor,
-            self.reach,
-            self.s.normal_radius_m,
-        )
+        hood = self._hood(keys, np.zeros((0, 3)), np.zeros((0, 3)))
         # A normal from a handful of points is noise: ask for a real neighbourhood.
         ok = (stats[:, k.STRICT_COLUMN] >= self.s.min_points) & (hood[:, 0] >= MIN_NEIGHBOURHOOD)
         keys, stats, hood = keys[ok], stats[ok], hood[ok]
-        normal, flat = _normals(hood)
-        keys, stats, hood, normal = keys[flat], stats[flat], hood[flat], normal[flat]
+        normal, least, flat = _normals(hood)
+        keys, stats, hood, normal, least = keys[flat], stats[flat], hood[flat], normal[flat], least[flat]
         if not len(keys):
             return
         corner = _corners(keys) * self.s.voxel_m
-        own = corner + stats[:, 1:4] / stats[:, 0:1]
+        own = stats[:, 1:4] / stats[:, 0:1]
         # Start the centroid on the plane fitted to the neighbourhood, not at the mean of the voxel's own
         # points: noise puts those a layer above or below the surface, and a gate centred there would
         # cut one tail of the noise and bias the voxel for good.
-        surface = corner + hood[:, 1:4] / hood[:, 0:1]
-        centroid = own - np.einsum("ij,ij->i", own - surface, normal)[:, None] * normal
+        start = own - np.einsum("ij,ij->i", own - hood[:, 1:4] / hood[:, 0:1], normal)[:, None] * normal
+        noisy = np.sqrt(least) > NOISY * self.s.radius_m
+        self._recentre(keys, own, start, normal, noisy)
+        centroid = corner + start
         claimed = k.on_existing_axis(
             centroid,
             normal,
@@ -379,7 +397,40 @@ class CylinderMerge:
         k.claim_all(self.vkeys, self.vvals, keys[claimed])
         self.counts["claimed"] = self.counts.get("claimed", 0) + int(claimed.sum())
         keep = ~claimed
-        self._append(keys[keep], centroid[keep], normal[keep], stats[keep, 0])
+        self._append(keys[keep], centroid[keep], normal[keep], stats[keep, 0], noisy[keep])
+
+    def _recentre(
+        self, keys: np.ndarray, own: np.ndarray, start: np.ndarray, normal: np.ndarray, noisy: np.ndarray
+    ) -> None:
+        """Move noisy voxels' starts onto the plane of a cylinder neighbourhood through them, in place.
+
+        A sphere's points lean towards its centre, the voxel's layer: by about 2 a var / R^2 for a
+        sphere of radius R whose centre is a off the plane, var being the points' spread along the
+        normal (0.5 mm at sigma = 5 mm). A cylinder along the normal through the start holds the whole
+        noise layer instead. Where the noise is small the lean is too, and the second look is skipped.
+        """
+        again = np.flatnonzero(noisy)
+        hood = self._hood(keys[again], start[again], normal[again])
+        enough = hood[:, 0] >= MIN_NEIGHBOURHOOD
+        again, hood = again[enough], hood[enough]
+        n, point = normal[again], own[again]
+        start[again] = point - np.einsum("ij,ij->i", point - hood[:, 1:4] / hood[:, 0:1], n)[:, None] * n
+        self.counts["recentred"] = self.counts.get("recentred", 0) + len(again)
+
+    def _hood(self, keys: np.ndarray, centres: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """Neighbourhood sums: spheres around the voxels, or (``normals`` given) cylinders."""
+        return k.neighbourhood_stats(
+            keys,
+            self.hood,
+            self.hkeys,
+            self.hvals,
+            self.s.voxel_m,
+            self.factor,
+            self.reach,
+            self.s.normal_radius_m,
+            centres,
+            normals,
+        )
 
     def _remember(self, keys: np.ndarray, stats: np.ndarray) -> None:
         """Add a round's pending sums to the table of everything seen at initialisation time."""
@@ -395,13 +446,19 @@ class CylinderMerge:
         )
 
     def _append(
-        self, keys: np.ndarray, centroid: np.ndarray, normal: np.ndarray, strength: np.ndarray
+        self,
+        keys: np.ndarray,
+        centroid: np.ndarray,
+        normal: np.ndarray,
+        strength: np.ndarray,
+        noisy: np.ndarray,
     ) -> None:
         first, count = self.n_voxels, len(keys)
         self._reserve(first + count)
         block = slice(first, first + count)
         self.keys[block], self.centroid[block], self.anchor[block] = keys, centroid, centroid
         self.normal[block], self.active[block] = normal, True
+        self.gate[block, k.NOISY_COLUMN] = noisy
         self.n_voxels = first + count
         k.insert_all(self.vkeys, self.vvals, keys, first)
         all_strength = np.zeros(self.n_voxels)
@@ -469,9 +526,9 @@ class CylinderMerge:
         v = self.n_voxels
         sums = self.sums[:v]
         keep = self.active[:v] & (sums[:, 0] >= max(1, self.s.min_observations))
-        n = sums[keep, 0]
-        mean_s = sums[keep, 4] / n
-        spread = np.sqrt(np.maximum(sums[keep, 5] / n - mean_s**2, 0.0) * n / np.maximum(n - 1, 1))
+        n, weight = sums[keep, 0], sums[keep, 1]
+        mean_s = sums[keep, 5] / weight
+        spread = np.sqrt(np.maximum(sums[keep, 6] / weight - mean_s**2, 0.0) * n / np.maximum(n - 1, 1))
         spread[n < 2] = np.nan
         sigma_model = spread if self.s.camera_sigma_m is None else np.full_like(spread, self.s.camera_sigma_m)
         root = np.sqrt(n)
@@ -493,8 +550,8 @@ def _corners(keys: np.ndarray) -> np.ndarray:
     return np.column_stack([((keys >> shift) & k.MASK) - k.BIAS for shift in (0, 21, 42)]).astype(np.float64)
 
 
-def _normals(hood: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit normals from neighbourhood sums, oriented to the cameras; and which are well defined."""
+def _normals(hood: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Normals from neighbourhood sums (to the cameras), the variance along them, which are defined."""
     n = hood[:, 0]
     mean = hood[:, 1:4] / n[:, None]
     upper = hood[:, 4:10] / n[:, None]
@@ -508,4 +565,4 @@ def _normals(hood: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     normal[flip] *= -1.0
     # A patch must be flatter than it is wide for its normal to mean anything.
     flat = values[:, 0] < 0.5 * values[:, 1]
-    return normal, flat
+    return normal, np.maximum(values[:, 0], 0.0), flat

@@ -15,6 +15,9 @@ import numpy as np
 nb.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]  # type: ignore[attr-defined]
 
 EMPTY = np.int64(-1)
+NOISY_COLUMN = 6  # gate: 1.0 where the voxel is noisy (its points spread along the normal beyond r)
+MAX_WEIGHT = 2.0  # the density weights' bound, either way
+LOCAL_REACH = 2  # pixels: the stencil of _local_depth
 STRICT_COLUMN = 13  # pending stats: count of the points within the strict limits
 CLAIMED = np.int64(-2)  # a key on the axis of an existing voxel: never a voxel of its own
 BIAS = 1 << 20  # voxel coordinates are offset by 2^20 and packed in 21 bits each
@@ -78,21 +81,127 @@ def insert(table_keys: np.ndarray, table_vals: np.ndarray, key: np.int64, value:
 
 
 @nb.njit(cache=True, inline="always")
-def _voxel_in_view(gate: np.ndarray, j: int | np.int64, pose: np.ndarray, limits: np.ndarray) -> bool:
-    """Whether voxel j's centroid is in the acceptable range of this camera and in the bounding box.
+def _voxel_in_view(
+    gate: np.ndarray,
+    j: int | np.int64,
+    pose: np.ndarray,
+    limits: np.ndarray,
+    radius: float,
+    half_height: float,
+    depth: np.ndarray,
+    scale: float,
+    rays: np.ndarray,
+) -> bool:
+    """Whether this camera's points may update voxel j.
 
-    The range is judged on where the surface is, not on each noisy sample: cutting samples at the
-    range limits would keep only one tail of the noise there and bias those surfaces by a sizeable
-    part of sigma (0.6 mm at sigma = 5 mm).
+    The voxel's centroid must be in the acceptable range of the camera and in the bounding box: the
+    range is judged on where the surface is, not on each noisy sample, as cutting samples at the
+    range limits would keep only one tail of the noise there (a bias of 0.6 mm at sigma = 5 mm).
+    For a noisy voxel the camera must also see the whole cylinder: depth noise moves a point along
+    its ray, sideways to the cylinder, so a cylinder cut by the image border or by a depth edge
+    receives the points pushed in from one side only (a bias of a sizeable part of sigma).
     """
     c0, c1, c2 = gate[j, 0], gate[j, 1], gate[j, 2]
-    zj = (c0 - pose[0, 3]) * pose[0, 2] + (c1 - pose[1, 3]) * pose[1, 2] + (c2 - pose[2, 3]) * pose[2, 2]
-    return bool(
+    d0, d1, d2 = c0 - pose[0, 3], c1 - pose[1, 3], c2 - pose[2, 3]
+    zj = d0 * pose[0, 2] + d1 * pose[1, 2] + d2 * pose[2, 2]
+    if not (
         limits[0] <= zj <= limits[1]
         and limits[2] <= c0 <= limits[5]
         and limits[3] <= c1 <= limits[6]
         and limits[4] <= c2 <= limits[7]
-    )
+    ):
+        return False
+    if gate[j, NOISY_COLUMN] == 0.0:
+        return True
+    xj = d0 * pose[0, 0] + d1 * pose[1, 0] + d2 * pose[2, 0]
+    yj = d0 * pose[0, 1] + d1 * pose[1, 1] + d2 * pose[2, 1]
+    n0, n1, n2 = gate[j, 3], gate[j, 4], gate[j, 5]
+    nx = n0 * pose[0, 0] + n1 * pose[1, 0] + n2 * pose[2, 0]
+    ny = n0 * pose[0, 1] + n1 * pose[1, 1] + n2 * pose[2, 1]
+    nz = n0 * pose[0, 2] + n1 * pose[1, 2] + n2 * pose[2, 2]
+    for sign in (-1.0, 0.0, 1.0):  # the cylinder's two ends and its centre, in camera coordinates
+        z = zj + sign * half_height * nz
+        if z <= radius:
+            return False
+        x = (xj + sign * half_height * nx) / z
+        y = (yj + sign * half_height * ny) / z
+        pad = radius / z
+        if x < limits[8] + pad or x > limits[9] - pad or y < limits[10] + pad or y > limits[11] - pad:
+            return False
+        if not _sees_plane(gate, j, pose, limits, 2.0 * half_height, x, y, depth, scale, rays):
+            return False
+    return True
+
+
+@nb.njit(cache=True, inline="always")
+def _sees_plane(
+    gate: np.ndarray,
+    j: int | np.int64,
+    pose: np.ndarray,
+    limits: np.ndarray,
+    tolerance: float,
+    x: float,
+    y: float,
+    depth: np.ndarray,
+    scale: float,
+    rays: np.ndarray,
+) -> bool:
+    """Whether the pixel at (x/z, y/z) = (x, y) has a point within ``tolerance`` of voxel j's plane.
+
+    No data, or a point far in front of or behind the plane (an occluding surface, or one seen past
+    an edge), means the rays through that part of the cylinder do not reach the surface.
+    """
+    u = min(max(int(limits[12] * x + limits[14] + 0.5), 0), depth.shape[1] - 1)
+    v = min(max(int(limits[13] * y + limits[15] + 0.5), 0), depth.shape[0] - 1)
+    z = depth[v, u] * scale
+    if not z > 0.0:
+        return False
+    px = rays[v, u, 0] * z
+    py = rays[v, u, 1] * z
+    s = 0.0
+    for i in range(3):
+        xi = pose[i, 0] * px + pose[i, 1] * py + pose[i, 2] * z + pose[i, 3]
+        s += (xi - gate[j, i]) * gate[j, 3 + i]
+    return abs(s) <= tolerance
+
+
+@nb.njit(cache=True, inline="always")
+def _density_weight(
+    z: float, d0: float, d1: float, d2: float, s: float, g: np.ndarray, pose: np.ndarray
+) -> float:
+    """Weight of a point at depth z, offset (d0, d1, d2) from the gate centre, s along the normal.
+
+    Depth noise moves points along their rays, and a cylinder does not take them evenly: a camera's
+    rays thin out as 1 / z^2, so more of those moved towards the camera land in it, and the offset
+    along the normal a given depth error makes grows with the ray's slope a = n . (camera - x) / z.
+    The cylinder holds a / z^2 points per unit of depth error, so weighting each by z^2 / a^2 makes
+    the weighted offsets an even function of the depth error about the surface (a / z^2 for the
+    density, 1 / a more to turn depth errors into offsets). Both are taken relative to the gate
+    centre's, so the weights stay near 1.
+    """
+    zc = z - (d0 * pose[0, 2] + d1 * pose[1, 2] + d2 * pose[2, 2])
+    # The camera's height above the voxel's plane, at the centre and at the point.
+    qc = (pose[0, 3] - g[0]) * g[3] + (pose[1, 3] - g[1]) * g[4] + (pose[2, 3] - g[2]) * g[5]
+    ratio = (z / zc) * (z / zc) * qc / (qc - s)
+    # Where the view grazes the surface the camera's height above the plane nears h / 2 and the slope's
+    # ratio runs away (an edge voxel's gate then drifts onto the next face): keep within a factor 2.
+    return float(min(max(ratio * ratio, 1.0 / MAX_WEIGHT), MAX_WEIGHT))
+
+
+@nb.njit(cache=True, inline="always")
+def _local_depth(depth: np.ndarray, v: int, u: int) -> float:
+    """Mean depth (counts) of the valid pixels of a 5 x 5 stencil, every other one, around (v, u)."""
+    total, count = 0.0, 0
+    for dv in range(-LOCAL_REACH, LOCAL_REACH + 1, 2):
+        y = v + dv
+        if y < 0 or y >= depth.shape[0]:
+            continue
+        for du in range(-LOCAL_REACH, LOCAL_REACH + 1, 2):
+            x = u + du
+            if 0 <= x < depth.shape[1] and depth[y, x] > 0:
+                total += depth[y, x]
+                count += 1
+    return total / count
 
 
 @nb.njit(cache=True, nogil=True)
@@ -128,9 +237,11 @@ def accumulate_frame(
         scale: Metres per count.
         rays: (H, W, 3) per-pixel rays (x/z, y/z, 1).
         pose: base_T_camera.
-        limits: [zmin, zmax, xmin, ymin, zmin_box, xmax, ymax, zmax_box] (range, then bounding box).
-            A voxel takes a point only if the voxel itself is within them, seen from this camera;
-            points are first cut at the limits widened by h / 2, the gate's reach along the normal.
+        limits: [zmin, zmax, xmin, ymin, zmin_box, xmax, ymax, zmax_box] (range, then bounding box),
+            then the image's extent [xmin, xmax, ymin, ymax] in x/z, y/z and the pinhole [fx, fy, cx,
+            cy]. A voxel takes a point only if the voxel itself is within the limits, seen from this
+            camera; points are first cut at the range widened by h / 2, the gate's reach along the
+            normal (by h for new voxels' sums).
         voxel: Voxel edge, m.
         radius: Cylinder radius r.
         half_height: Half the cylinder height, h / 2.
@@ -143,14 +254,16 @@ def accumulate_frame(
             line a row). The centroids are fixed during a round: they are the gate centres.
         active: (V,) voxel is kept (not suppressed), one entry per voxel so far.
         first_voxel: Only voxels with an id at least this are updated.
-        acc: (V, 6) accumulators: count, sum(x - c) (3), sum(s), sum(s^2), s = (x - c) . n, relative
-            to the gate centre c (the caller moves them to the voxel's anchor).
+        acc: (V, 7) accumulators: count, then weighted: sum(w), sum(w (x - c)) (3), sum(w s),
+            sum(w s^2), s = (x - c) . n, relative to the gate centre c (the caller moves them to the
+            voxel's anchor); w = (z / z_c)^2, the point's depth over the centroid's, seen from the camera.
         voxel_keys: Hash keys of the voxel table (key -> voxel id).
         voxel_vals: Hash values of the voxel table.
         pend_keys: Hash keys of the pending table (keys of voxels not yet initialised).
         pend_vals: Hash values of the pending table (row in pend_stats).
-        pend_stats: (P, 14) pending sums: count, sum x (3), sum xx^T upper (6), sum view (3), relative
-            to the voxel's corner, and the count of points within the strict limits.
+        pend_stats: (P, 14) pending sums, weighted by (z / z_mid)^2: weight, sum x (3), sum xx^T upper
+            (6), sum view (3), relative to the voxel's corner; and the count of points within the
+            strict limits.
         pend_used: Rows of ``pend_stats`` in use.
         collect_pending: Accumulate points of unknown voxels into the pending table.
 
@@ -166,13 +279,16 @@ def accumulate_frame(
     cam = pose[:3, 3]
     m = half_height
     last_key, lo, hi, known, row = EMPTY, 0, 0, True, EMPTY
-    view = np.zeros(active.shape[0], np.bool_)  # this camera sees voxel j in range
-    for j in range(first_voxel, active.shape[0]):
-        view[j] = active[j] and _voxel_in_view(gate, j, pose, limits)
+    inv_mid2 = 4.0 / (limits[0] + limits[1]) ** 2
+    # No point beyond h / 2 of the range can be in the cylinder of a voxel in range; new voxels' sums
+    # take twice that, so the noise of a surface at the limits is not cut at two sigma (sigma = 5 mm).
+    cut = 2 * m if collect_pending else m
+    # Whether this camera sees voxel j in range, judged when a point first needs it: 0 not yet, 1 yes, 2 no.
+    view = np.zeros(active.shape[0], np.int8)
     for v in range(height):
         for u in range(width):
             z = depth[v, u] * scale
-            if z < limits[0] - m or z > limits[1] + m or z <= 0.0:
+            if z < limits[0] - cut or z > limits[1] + cut or z <= 0.0:
                 continue
             px = rays[v, u, 0] * z
             py = rays[v, u, 1] * z
@@ -216,7 +332,14 @@ def accumulate_frame(
             hit = False
             for e in range(lo, hi):
                 j = list_voxel[e]
-                if j < first_voxel or not view[j]:
+                if j < first_voxel:
+                    continue
+                if view[j] == 0:
+                    view[j] = 2
+                    seen = active[j] and _voxel_in_view(gate, j, pose, limits, radius, m, depth, scale, rays)
+                    if seen:
+                        view[j] = 1
+                if view[j] != 1:
                     continue
                 g = gate[j]
                 d0 = x0 - g[0]
@@ -225,19 +348,27 @@ def accumulate_frame(
                 s = d0 * g[3] + d1 * g[4] + d2 * g[5]
                 # Branch-free: beside the axis a point is in or out of a neighbour's cylinder at random,
                 # where a branch mispredicts; adding zeros leaves the sums bit for bit the same.
-                w = np.float64((abs(s) <= half_height) & (d0 * d0 + d1 * d1 + d2 * d2 - s * s <= r2))
+                inside = np.float64((abs(s) <= half_height) & (d0 * d0 + d1 * d1 + d2 * d2 - s * s <= r2))
+                w = inside * _density_weight(z, d0, d1, d2, s, g, pose)
                 a = acc[j]
-                a[0] += w
-                a[1] += w * d0
-                a[2] += w * d1
-                a[3] += w * d2
-                a[4] += w * s
-                a[5] += w * s * s
-                hit |= bool(w > 0.0)
+                a[0] += inside
+                a[1] += w
+                a[2] += w * d0
+                a[3] += w * d1
+                a[4] += w * d2
+                a[5] += w * s
+                a[6] += w * s * s
+                hit |= bool(inside > 0.0)
             if hit:
                 used += 1
             if known:
                 continue
+            # The range decides on where the surface is, not on this noisy sample (which would keep one
+            # tail of the noise at the limits and bias the new voxel's start): its neighbours' depth.
+            if not limits[0] + m <= z <= limits[1] - m:  # near the limits: is the surface in range?
+                zs = _local_depth(depth, v, u) * scale
+                if not limits[0] <= zs <= limits[1]:
+                    continue
             if 2 * (n_pend + 1) > pend_keys.shape[0] or n_pend >= pend_stats.shape[0]:
                 continue  # table full: the caller grows it and these points are seen again next round
             if row == EMPTY:
@@ -248,19 +379,22 @@ def accumulate_frame(
             q1 = x1 - iy * voxel
             q2 = x2 - iz * voxel
             st = pend_stats[row]
-            st[0] += 1.0
-            st[1] += q0
-            st[2] += q1
-            st[3] += q2
-            st[4] += q0 * q0
-            st[5] += q0 * q1
-            st[6] += q0 * q2
-            st[7] += q1 * q1
-            st[8] += q1 * q2
-            st[9] += q2 * q2
-            st[10] += cam[0] - x0
-            st[11] += cam[1] - x1
-            st[12] += cam[2] - x2
+            # The cylinder's density weight, (z / z_mid)^2: within a frame it undoes the rays' 1 / z^2,
+            # and a scale shared by all frames leaves a mean unbiased.
+            w = z * z * inv_mid2
+            st[0] += w
+            st[1] += w * q0
+            st[2] += w * q1
+            st[3] += w * q2
+            st[4] += w * q0 * q0
+            st[5] += w * q0 * q1
+            st[6] += w * q0 * q2
+            st[7] += w * q1 * q1
+            st[8] += w * q1 * q2
+            st[9] += w * q2 * q2
+            st[10] += w * (cam[0] - x0)
+            st[11] += w * (cam[1] - x1)
+            st[12] += w * (cam[2] - x2)
             st[STRICT_COLUMN] += strict
     return in_range, used, n_pend
 
@@ -310,11 +444,17 @@ def neighbourhood_stats(
     factor: int,
     reach: int,
     radius: float,
+    centres: np.ndarray,
+    normals: np.ndarray,
 ) -> np.ndarray:
     """Sum, for each voxel, the coarse cells (``factor`` voxels a side) around it within ``radius``.
 
-    The cells within ``reach`` of the voxel's own coarse cell count when their centres lie within
-    ``radius`` of the voxel's centre: a sphere, so the neighbourhood is centred on the voxel.
+    Without ``normals`` (zero rows) the cells within ``reach`` of the voxel's own coarse cell count
+    when their centres lie within ``radius`` of the voxel's centre: a sphere centred on the voxel.
+    With them, a cell counts when its centre lies within ``radius`` of the axis through
+    ``centres[p]`` (relative to the voxel's corner) along ``normals[p]``, and within ``radius`` of it
+    along that axis: a cylinder that holds the whole noise layer of a surface through that point, so
+    the mean of its points is not pulled towards the sphere's centre as a sphere's is.
 
     Returns:
         (P, 14) count, sum x (3), sum xx^T upper (6) and sum view (3), with x in the frame of the
@@ -323,12 +463,16 @@ def neighbourhood_stats(
     out = np.zeros((keys.shape[0], coarse.shape[1]))
     size = factor * voxel
     r2 = radius * radius
+    along_axis = normals.shape[0] > 0
     for p in nb.prange(keys.shape[0]):  # rows are independent: the same sums whatever the threads
         key = keys[p]
         ix = int(key & MASK) - BIAS
         iy = int((key >> 21) & MASK) - BIAS
         iz = int((key >> 42) & MASK) - BIAS
         cx, cy, cz = ix // factor, iy // factor, iz // factor
+        m0, m1, m2 = 0.5 * voxel, 0.5 * voxel, 0.5 * voxel
+        if along_axis:
+            m0, m1, m2 = centres[p, 0], centres[p, 1], centres[p, 2]
         for dx in range(-reach, reach + 1):
             for dy in range(-reach, reach + 1):
                 for dz in range(-reach, reach + 1):
@@ -336,10 +480,15 @@ def neighbourhood_stats(
                     o0 = (cx + dx) * size - ix * voxel
                     o1 = (cy + dy) * size - iy * voxel
                     o2 = (cz + dz) * size - iz * voxel
-                    e0 = o0 + 0.5 * (size - voxel)
-                    e1 = o1 + 0.5 * (size - voxel)
-                    e2 = o2 + 0.5 * (size - voxel)
-                    if e0 * e0 + e1 * e1 + e2 * e2 > r2:
+                    e0 = o0 + 0.5 * size - m0
+                    e1 = o1 + 0.5 * size - m1
+                    e2 = o2 + 0.5 * size - m2
+                    d2 = e0 * e0 + e1 * e1 + e2 * e2
+                    if along_axis:
+                        s = e0 * normals[p, 0] + e1 * normals[p, 1] + e2 * normals[p, 2]
+                        if abs(s) > radius or d2 - s * s > r2:
+                            continue
+                    elif d2 > r2:
                         continue
                     q = lookup(table_keys, table_vals, pack(cx + dx, cy + dy, cz + dz))
                     if q == EMPTY:

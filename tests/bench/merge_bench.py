@@ -51,33 +51,45 @@ def scan(scene: str, noise: str, width: int, height: int, frames: int) -> Path:
     return ws
 
 
+# The simulated cells put the table and the parts' faces on planes of the voxel grid (z = 0, 100 mm,
+# 160 mm, ...). A surface exactly between two layers of voxel centres is a lucky case for TSDF: its
+# zero crossing then sits halfway between two equally noisy SDF samples (median error 0.02 mm at
+# sigma = 5 mm on the plate's plane, against 0.11 mm 0.3 mm off it). A real part is nowhere near so
+# aligned, so the accuracy rows move every scan, for every method, by this fixed sub-voxel offset
+# (the frames' poses) and move the clouds back before measuring.
+GRID_OFFSET_M = np.array([0.0003, 0.0007, 0.0010])
+
+
+def offset_frames(frames: Any) -> Any:
+    """The frames with the base frame moved by GRID_OFFSET_M."""
+    for frame in frames:
+        base_T_camera = frame.base_T_camera.copy()
+        base_T_camera[:3, 3] += GRID_OFFSET_M
+        yield dataclasses.replace(frame, base_T_camera=base_T_camera)
+
+
 def merged(ws: Path, method: str, noise: str) -> tuple[Any, float]:
-    """Merge an ingested scan with a method; (cloud, seconds)."""
-    from cellscan.stages.merge import CylinderSettings, MergeSettings, merge_frames
+    """Merge an ingested scan with a method, moved by GRID_OFFSET_M and back; (cloud, seconds)."""
+    from cellscan.stages.merge import CylinderSettings, MergeSettings, baselines, merge_frames
     from cellscan.stages.merge.source import ingest_frames, read_camera
 
     camera, _ = read_camera(ws / "ingest")
     # The cylinder's normals need a neighbourhood well above the noise: the paper's 5 mm needs ~15 mm.
     cyl = CylinderSettings(normal_radius_m=0.016 if noise == "paper" else 0.006)
+    trunc = 0.015 if noise == "paper" else None
     t0 = time.perf_counter()
-    if method == "tsdf_range":
-        from cellscan.stages.merge import baselines
-
-        options = baselines.BaselineSettings(
-            voxel_m=cyl.voxel_m, tsdf_trunc_m=0.015 if noise == "paper" else None
-        )
-        cloud = baselines.tsdf(ingest_frames(ws / "ingest"), camera, options, range_filter=True)
-    elif method == "tsdf" and noise == "paper":
-        from cellscan.stages.merge import baselines
-
-        options = baselines.BaselineSettings(voxel_m=cyl.voxel_m, tsdf_trunc_m=0.015)
-        cloud = baselines.tsdf(ingest_frames(ws / "ingest"), camera, options)
+    frames = offset_frames(ingest_frames(ws / "ingest"))
+    cloud: Any
+    if method in ("tsdf_range", "tsdf"):
+        options = baselines.BaselineSettings(voxel_m=cyl.voxel_m, tsdf_trunc_m=trunc)
+        cloud = baselines.tsdf(frames, camera, options, range_filter=method == "tsdf_range")
     else:
         if method == "cylinder_full":
             method, cyl = "cylinder", dataclasses.replace(cyl, neighbours="cylinder")
-        settings = MergeSettings(method, cyl)  # type: ignore[arg-type]
-        return merge_frames(ingest_frames(ws / "ingest"), camera, settings), time.perf_counter() - t0
-    return cloud, time.perf_counter() - t0
+        cloud = merge_frames(frames, camera, MergeSettings(method, cyl))  # type: ignore[arg-type]
+    seconds = time.perf_counter() - t0
+    cloud.points = cloud.points - GRID_OFFSET_M
+    return cloud, seconds
 
 
 def accuracy_rows(frames: int) -> list[dict[str, Any]]:
