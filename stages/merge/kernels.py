@@ -182,7 +182,10 @@ def _density_weight(
     zc = z - (d0 * pose[0, 2] + d1 * pose[1, 2] + d2 * pose[2, 2])
     # The camera's height above the voxel's plane, at the centre and at the point.
     qc = (pose[0, 3] - g[0]) * g[3] + (pose[1, 3] - g[1]) * g[4] + (pose[2, 3] - g[2]) * g[5]
-    ratio = (z / zc) * (z / zc) * qc / (qc - s)
+    q = qc - s
+    if abs(q) < 1e-12:  # the camera in the point's plane: the bound below is the answer anyway
+        return MAX_WEIGHT
+    ratio = (z / zc) * (z / zc) * qc / q
     # Where the view grazes the surface the camera's height above the plane nears h / 2 and the slope's
     # ratio runs away (an edge voxel's gate then drifts onto the next face): keep within a factor 2.
     return float(min(max(ratio * ratio, 1.0 / MAX_WEIGHT), MAX_WEIGHT))
