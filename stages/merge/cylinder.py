@@ -206,7 +206,7 @@ class CylinderMerge:
         self.n_hood = 0
         self.keys = np.zeros(0, np.int64)
         self.anchor = np.zeros((0, 3))
-        self.gate = np.zeros((0, GATE_COLUMNS))  # centroid and normal, one cache line a voxel
+        self.gate = np.zeros((0, GATE_COLUMNS))  # centroid, normal, noisy: one cache line a voxel
         self.active = np.zeros(0, np.bool_)
         self.sums = np.zeros((0, ACC_COLUMNS))
         self.threads = max(1, settings.threads)
@@ -346,9 +346,8 @@ class CylinderMerge:
         # Once enough points are in, their own spread says whether the voxel is noisy: the start's
         # guess came from a whole neighbourhood, whose spread also holds curvature and edges.
         known = np.flatnonzero(sums[:, 0] >= MIN_SPREAD_POINTS)
-        mean = sums[known, 5] / sums[known, 1]
-        spread2 = sums[known, 6] / sums[known, 1] - mean**2
-        self.gate[first + known, k.NOISY_COLUMN] = spread2 > (NOISY * self.s.radius_m) ** 2
+        _, variance = _along_normal(sums[known])
+        self.gate[first + known, k.NOISY_COLUMN] = variance > (NOISY * self.s.radius_m) ** 2
         for acc in self.acc:
             acc[first : self.n_voxels] = 0.0
 
@@ -526,9 +525,9 @@ class CylinderMerge:
         v = self.n_voxels
         sums = self.sums[:v]
         keep = self.active[:v] & (sums[:, 0] >= max(1, self.s.min_observations))
-        n, weight = sums[keep, 0], sums[keep, 1]
-        mean_s = sums[keep, 5] / weight
-        spread = np.sqrt(np.maximum(sums[keep, 6] / weight - mean_s**2, 0.0) * n / np.maximum(n - 1, 1))
+        n = sums[keep, 0]
+        _, variance = _along_normal(sums[keep])
+        spread = np.sqrt(np.maximum(variance, 0.0) * n / np.maximum(n - 1, 1))
         spread[n < 2] = np.nan
         sigma_model = spread if self.s.camera_sigma_m is None else np.full_like(spread, self.s.camera_sigma_m)
         root = np.sqrt(n)
@@ -543,6 +542,12 @@ class CylinderMerge:
             bound95=1.96 * sigma_model / root + self.s.omega_m,
             counts=counts,
         )
+
+
+def _along_normal(sums: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted mean and variance of the accepted points' offsets along the normal, per row of sums."""
+    mean = sums[:, 5] / sums[:, 1]
+    return mean, sums[:, 6] / sums[:, 1] - mean**2
 
 
 def _corners(keys: np.ndarray) -> np.ndarray:

@@ -253,13 +253,13 @@ def accumulate_frame(
         list_start: (K + 1,) where each list starts in ``list_voxel`` (the lists are contiguous, so
             a point's candidates load together instead of one pointer after another).
         list_voxel: The voxels of each list: those whose cylinder passes through the key's voxel.
-        gate: (V, 8) each voxel's cylinder: centroid (3), normal (3), two unused columns (one cache
-            line a row). The centroids are fixed during a round: they are the gate centres.
+        gate: (V, 8) each voxel's cylinder: centroid (3), normal (3), noisy flag, an unused column
+            (one cache line a row). The centroids are fixed during a round: they are the gate centres.
         active: (V,) voxel is kept (not suppressed), one entry per voxel so far.
         first_voxel: Only voxels with an id at least this are updated.
         acc: (V, 7) accumulators: count, then weighted: sum(w), sum(w (x - c)) (3), sum(w s),
             sum(w s^2), s = (x - c) . n, relative to the gate centre c (the caller moves them to the
-            voxel's anchor); w = (z / z_c)^2, the point's depth over the centroid's, seen from the camera.
+            voxel's anchor); w is ``_density_weight``'s, (z / z_c)^2 (a_c / a)^2 within a factor 2.
         voxel_keys: Hash keys of the voxel table (key -> voxel id).
         voxel_vals: Hash values of the voxel table.
         pend_keys: Hash keys of the pending table (keys of voxels not yet initialised).
@@ -708,6 +708,7 @@ def axis_entries(
         (keys, voxel ids), one row per distinct key of each N_i.
     """
     per = _cylinder_capacity(voxel, radius, half_height)
+    on_axis = 2 * int(np.ceil(half_height / (0.5 * voxel))) + 1  # the keys _axis_keys can list
     count = 0
     for i in range(first, centroid.shape[0]):
         if active[i]:
@@ -716,15 +717,14 @@ def axis_entries(
     owners = np.empty(count, np.int64)
     n = 0
     buf = np.empty(per, np.int64)
+    axis_buf = buf[:on_axis]
     for i in range(first, centroid.shape[0]):
         if not active[i]:
             continue
         if whole_cylinder:
             listed = _cylinder_keys(centroid, normal, i, voxel, radius, half_height, buf)
         else:
-            listed = _axis_keys(
-                centroid, normal, i, voxel, buf[: 2 * int(np.ceil(half_height / (0.5 * voxel))) + 1]
-            )
+            listed = _axis_keys(centroid, normal, i, voxel, axis_buf)
         for m in range(listed):
             keys[n] = buf[m]
             owners[n] = i
