@@ -26,8 +26,10 @@ def loglog_svg(points: list[list[float]], path: Path, xlabel: str, ylabel: str, 
     """
     pts = [(float(p[0]), float(p[1])) for p in points if p[0] > 0 and p[1] > 0]
     xs, ys = [p[0] for p in pts], [p[1] for p in pts]
+    # The reference line runs from the first point to the last x; the frame holds all of it.
+    ref = [(x, pts[0][1] * math.sqrt(pts[0][0] / x)) for x in (pts[0][0], xs[-1])]
     x0, x1 = min(xs) / 1.5, max(xs) * 1.5
-    y0, y1 = min(ys) / 2, max(ys) * 2
+    y0, y1 = min(*ys, ref[1][1]) / 2, max(ys) * 2
 
     def sx(x: float) -> float:
         return MARGIN + (WIDTH - 2 * MARGIN) * (math.log10(x) - math.log10(x0)) / (
@@ -60,7 +62,6 @@ def loglog_svg(points: list[list[float]], path: Path, xlabel: str, ylabel: str, 
                 f'<line x1="{MARGIN}" y1="{sy(t):.1f}" x2="{WIDTH - MARGIN}" y2="{sy(t):.1f}" stroke="#ddd"/>'
             )
             parts.append(f'<text x="{MARGIN - 6}" y="{sy(t) + 4:.1f}" text-anchor="end">{t:g}</text>')
-    ref = [(x, pts[0][1] * math.sqrt(pts[0][0] / x)) for x in (pts[0][0], xs[-1])]
     parts.append(
         f'<line x1="{sx(ref[0][0]):.1f}" y1="{sy(ref[0][1]):.1f}" x2="{sx(ref[1][0]):.1f}" y2="{sy(ref[1][1]):.1f}" '
         'stroke="#c33" stroke-dasharray="5,4"/>'

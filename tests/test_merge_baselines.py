@@ -252,6 +252,23 @@ def test_observable_surface_respects_view_range_and_occlusion() -> None:
     assert len(evaluate.observable_surface(mesh, [pose], CAMERA, 0.41, 0.45, samples=10_000)) == 0
 
 
+def test_accuracy_in_range_measures_only_the_observable_surface() -> None:
+    # Points 1 mm off the plane inside the camera's footprint, 3 mm off it far outside: all points
+    # give the mix, the observable ones only the footprint's 1 mm.
+    surface = evaluate.Surface(plane())
+    inside = np.array([[0.0, 0.0, PLANE_Z + 0.001], [0.02, 0.01, PLANE_Z + 0.001]])
+    outside = np.array([[0.4, 0.4, PLANE_Z + 0.003]])
+    acc = evaluate.accuracy_in_range(
+        np.vstack([inside, outside]), surface, [looking_down()], CAMERA, 0.25, 0.45
+    )
+    assert acc["count"] == 3 and acc["in_range_count"] == 2
+    assert acc["in_range_share"] == pytest.approx(2 / 3)
+    assert acc["in_range_mean_m"] == pytest.approx(0.001, abs=1e-9)
+    assert acc["max_m"] == pytest.approx(0.003, abs=1e-9)
+    empty = evaluate.accuracy_in_range(np.empty((0, 3)), surface, [looking_down()], CAMERA, 0.25, 0.45)
+    assert empty["in_range_count"] == 0 and math.isnan(empty["in_range_share"])
+
+
 def test_uncertainty_honesty_and_error_vs_n() -> None:
     err, bound = np.array([0.001, -0.002, 0.003, 0.0]), np.array([0.002, 0.002, 0.001, 0.0])
     assert evaluate.uncertainty_honesty(err, bound) == 0.75  # |-0.002| <= 0.002 counts, so does 0 <= 0

@@ -178,15 +178,23 @@ def test_a_surface_near_a_range_limit_is_not_biased(limit: str) -> None:
     assert abs(float(np.mean(cloud.points[near, 2]))) < 0.1 * sigma
 
 
-def oblique_plane_frames(n: int, sigma: float, tilt_deg: float, seed: int = 0) -> list[PosedFrame]:
-    """Frames of the z = 0 plane from 0.37 m along a view tilted ``tilt_deg`` off its normal."""
+def oblique_plane_frames(
+    n: int, sigma: float, tilt_deg: float, seed: int = 0, overhang_m: float | None = None
+) -> list[PosedFrame]:
+    """Frames of the z = 0 plane from 0.37 m along a view tilted ``tilt_deg`` off its normal (towards
+    +x), under a half-plane z = ``overhang_m`` over x < 0 if one is given."""
     rng = np.random.default_rng(seed)
     tilt = np.radians(tilt_deg)
     frames = []
     for i in range(n):
         x, y = rng.uniform(-0.004, 0.004, 2)
         view = look_at(np.array([x + 0.37 * np.sin(tilt), y, 0.37 * np.cos(tilt)]), np.array([x, y, 0.0]))
-        depth = -view[2, 3] / (CAMERA.rays @ view[:3, :3].T)[..., 2]  # z-depth of each ray's hit
+        rays = CAMERA.rays @ view[:3, :3].T
+        depth = -view[2, 3] / rays[..., 2]  # z-depth of each ray's hit
+        if overhang_m is not None:
+            t_over = (overhang_m - view[2, 3]) / rays[..., 2]
+            under = (view[0, 3] + t_over * rays[..., 0] < 0.0) & (t_over > 0) & (t_over < depth)
+            depth = np.where(under, t_over, depth)
         depth += sigma * rng.standard_normal(depth.shape)
         frames.append(PosedFrame(i, i * FPS_NS, depth.astype(np.float32), 1.0, view))
     return frames
@@ -237,6 +245,26 @@ def test_the_image_border_does_not_bias_a_plane() -> None:
     border &= cloud.n > 10
     assert border.sum() > 500
     assert abs(float(np.mean(cloud.points[border, 2]))) < 0.3e-3
+
+
+def test_a_cylinder_partly_hidden_by_a_nearer_surface_does_not_bias_its_voxel() -> None:
+    # A plate 30 mm over the plane hides it from x = -25 mm on (the view is 40 degrees off the normal).
+    # Near that shadow's edge the plate hides the near half of a plane voxel's cylinder from the
+    # camera, so the cylinder gets only points pushed beyond the plane (-1.4 mm without the test that
+    # the pixels at the cylinder's ends see its plane; voxels inside the shadow at -3 mm).
+    height, tilt = 0.030, 40.0
+    settings = CylinderSettings(buffer_s=0.5, normal_radius_m=0.016, min_range_m=0.2, max_range_m=0.6)
+    merger = CylinderMerge(CAMERA, settings)
+    for frame in oblique_plane_frames(40, PAPER_SIGMA, tilt, overhang_m=height):
+        merger.add(frame)
+    cloud = merger.finish()
+    p = cloud.points
+    plane = (np.abs(p[:, 2]) < 0.008) & (np.abs(p[:, 1]) < 0.03) & (cloud.n > 10)
+    shadow_edge = -height * np.tan(np.radians(tilt))
+    near = plane & (p[:, 0] < shadow_edge + 0.010)
+    assert near.sum() > 30
+    assert abs(float(np.mean(p[near, 2]))) < 0.3e-3
+    assert abs(float(np.mean(p[plane & (p[:, 0] > 0.0), 2]))) < 0.15e-3
 
 
 def test_frames_that_see_a_surface_beyond_the_range_do_not_bias_its_start() -> None:

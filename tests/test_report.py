@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -164,3 +165,16 @@ def test_compare_sets_methods_side_by_side(tmp_path: Path) -> None:
     assert "the same scale for every run" in page
     missing = CliRunner().invoke(cli, ["report", "-o", str(tmp_path / "x"), "--compare", str(tmp_path)])
     assert missing.exit_code == 1 and "summary.json: missing; run `cellscan report`" in missing.output
+
+
+def test_loglog_plot_keeps_its_reference_line_in_the_frame(tmp_path: Path) -> None:
+    # Errors that fall slower than 1/sqrt(n): the reference line ends below every point.
+    from cellscan.reports.figures import HEIGHT, MARGIN, loglog_svg
+
+    path = tmp_path / "plot.svg"
+    loglog_svg([[3, 1.3], [100, 0.4], [2000, 0.16]], path, "n", "error (mm)", "title")
+    svg = path.read_text()
+    line = re.search(r'<line x1="[\d.]+" y1="([\d.]+)" x2="[\d.]+" y2="([\d.]+)" stroke="#c33"', svg)
+    assert line is not None
+    assert all(MARGIN <= float(y) <= HEIGHT - MARGIN for y in line.groups())
+    assert svg.count("<circle") == 3

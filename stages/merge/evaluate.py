@@ -116,13 +116,16 @@ def signed_distances(points: np.ndarray, mesh: MeshLike | Surface) -> np.ndarray
     return np.asarray(np.where(side < 0, -distance, distance))
 
 
-def accuracy(points: np.ndarray, mesh: MeshLike) -> dict[str, float]:
+def accuracy(points: np.ndarray, mesh: MeshLike | Surface) -> dict[str, float]:
     """Summary of the unsigned distances of ``points`` to ``mesh``.
 
     Returns:
         ``mean_m``, ``rms_m``, ``p95_m``, ``max_m`` (metres; NaN without points) and ``count``.
     """
-    d = surface_distances(points, mesh)
+    return _summary(surface_distances(points, mesh))
+
+
+def _summary(d: np.ndarray) -> dict[str, float]:
     if len(d) == 0:
         nan = math.nan
         return {"mean_m": nan, "rms_m": nan, "p95_m": nan, "max_m": nan, "count": 0}
@@ -164,7 +167,7 @@ def _sample(s: Surface, samples: int, seed: int) -> tuple[np.ndarray, np.ndarray
 
 
 def observable_surface(
-    mesh: MeshLike,
+    mesh: MeshLike | Surface,
     poses: np.ndarray | Sequence[np.ndarray],
     camera: CameraIntrinsics,
     min_range: float,
@@ -201,6 +204,37 @@ def observable_surface(
     """
     surface = _surface(mesh)
     points, normals = _sample(surface, samples, seed)
+    seen = observable(
+        surface,
+        points,
+        normals,
+        poses,
+        camera,
+        min_range,
+        max_range,
+        stride,
+        grazing_limit_deg,
+        occlusion_tol_m,
+    )
+    return np.asarray(points[seen])
+
+
+def observable(
+    surface: Surface,
+    points: np.ndarray,
+    normals: np.ndarray,
+    poses: np.ndarray | Sequence[np.ndarray],
+    camera: CameraIntrinsics,
+    min_range: float,
+    max_range: float,
+    stride: int = 10,
+    grazing_limit_deg: float = 80.0,
+    occlusion_tol_m: float = 0.001,
+) -> np.ndarray:
+    """Mask of the surface points (with their normals) that a pose observes within range.
+
+    The rules and the arguments are :func:`observable_surface`'s; ``surface`` is the true surface.
+    """
     seen = np.zeros(len(points), dtype=bool)
     cos_limit = math.cos(math.radians(grazing_limit_deg))
     for pose in np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)[:: max(1, stride)]:
@@ -211,7 +245,39 @@ def observable_surface(
             _in_view(points[todo], normals[todo], pose, camera, min_range, max_range, cos_limit)
         ]
         seen[candidates[_unoccluded(surface, points[candidates], pose[:3, 3], occlusion_tol_m)]] = True
-    return np.asarray(points[seen])
+    return seen
+
+
+def accuracy_in_range(
+    points: np.ndarray,
+    surface: Surface,
+    poses: np.ndarray | Sequence[np.ndarray],
+    camera: CameraIntrinsics,
+    min_range: float,
+    max_range: float,
+    stride: int = 10,
+) -> dict[str, float]:
+    """:func:`accuracy` of all the points, and of those whose nearest surface point is observable.
+
+    Methods that integrate every depth (TSDF without the range filter) also reconstruct surface that
+    no pose sees within the acceptable range, mostly table seen head-on from afar; their mean over
+    all their points then mixes in a region the range-filtered methods never output. Restricted to
+    the surface that :func:`observable` finds, every method is measured on the same surface.
+
+    Returns:
+        :func:`accuracy`'s keys; the same prefixed ``in_range_`` for the observable points; and
+        ``in_range_share``, the fraction of the points that are observable.
+    """
+    if len(points) == 0:
+        empty = _summary(np.empty(0))
+        return {**empty, **{f"in_range_{k}": v for k, v in empty.items()}, "in_range_share": math.nan}
+    distance, closest, _, normals = surface.exact(points)
+    keep = observable(surface, closest, normals, poses, camera, min_range, max_range, stride)
+    return {
+        **_summary(distance),
+        **{f"in_range_{k}": v for k, v in _summary(distance[keep]).items()},
+        "in_range_share": float(keep.mean()),
+    }
 
 
 def _in_view(

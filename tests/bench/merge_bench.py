@@ -1,8 +1,10 @@
 """Merge benchmark: accuracy, speed, memory and uncertainty honesty, beside Open3D TSDF in one run.
 
-- Accuracy: simulated scans (ground truth) of parts A and D, at the D415 noise formula and at the
-  paper's sigma = 5 mm, merged by the cylinder merge and by the baselines at the same voxel size;
-  mean, RMS, p95 and max distance to the true surface, and coverage of the observable surface.
+- Accuracy: simulated scans (ground truth) of parts A-D and the plate, at the D415 noise formula and
+  at the paper's sigma = 5 mm, merged by the cylinder merge and by the baselines at the same voxel
+  size; mean, RMS, p95 and max distance to the true surface, over all output points and over those
+  on the surface observable within the acceptable range (the same surface for every method), and
+  coverage of the observable surface.
 - Speed: frames per second of the whole merge (reading the ingest artefacts included) at 848x480 and
   1280x720, as a ratio to TSDF integration on the same frames.
 - Memory: peak RSS of the merge for 300, 900 and 2700 frames of the same scan (its frames fed 1, 3
@@ -31,6 +33,7 @@ import numpy as np
 BENCH_DIR = Path(__file__).resolve().parents[2] / "bench" / "work"
 # cylinder_full: the cylinder merge with neighbours="cylinder" (N_i = every voxel the cylinder reaches).
 METHODS = ("cylinder", "cylinder_full", "tsdf", "tsdf_range", "append", "append_range")
+ACCURACY_SCENES = ("part_a", "part_b", "part_c", "part_d", "plate")
 
 
 def scan(scene: str, noise: str, width: int, height: int, frames: int) -> Path:
@@ -99,22 +102,21 @@ def accuracy_rows(frames: int) -> list[dict[str, Any]]:
     from cellscan.stages.merge.source import read_camera
 
     rows = []
-    for scene in ("part_a", "part_d"):
+    for scene in ACCURACY_SCENES:
         for noise in ("d415", "paper"):
             ws = scan(scene, noise, 848, 480, frames)
             recording = ws.with_suffix("")
-            mesh_path = truth_dir(recording) / "scene.ply"
             import open3d as o3d
 
-            mesh = o3d.io.read_triangle_mesh(mesh_path)
+            surface = evaluate.Surface(o3d.io.read_triangle_mesh(truth_dir(recording) / "scene.ply"))
             camera, _ = read_camera(ws / "ingest")
             _, poses = read_truth_poses(recording)
             observable = evaluate.observable_surface(
-                mesh, poses, camera, 0.30, 0.45, samples=100_000, stride=10
+                surface, poses, camera, 0.30, 0.45, samples=1_000_000, stride=10
             )
             for method in METHODS:
                 cloud, seconds = merged(ws, method, noise)
-                acc = evaluate.accuracy(cloud.points, mesh)
+                acc = evaluate.accuracy_in_range(cloud.points, surface, poses, camera, 0.30, 0.45)
                 row = {
                     "scene": scene,
                     "noise": noise,
@@ -122,11 +124,12 @@ def accuracy_rows(frames: int) -> list[dict[str, Any]]:
                     "frames": frames,
                     "points": len(cloud.points),
                     **{k[:-2] + "_mm": round(v * 1e3, 4) for k, v in acc.items() if k.endswith("_m")},
+                    "in_range_share": round(acc["in_range_share"], 4),
                     "coverage": round(evaluate.coverage(cloud.points, observable), 4),
                     "fps": round(frames / seconds, 1),
                 }
                 if method.startswith("cylinder"):
-                    row.update(honesty(cloud, mesh))
+                    row.update(honesty(cloud, surface))
                 rows.append(row)
                 print(json.dumps(row), file=sys.stderr)
     return rows
@@ -239,16 +242,17 @@ def memory_rows(frames: int) -> list[dict[str, Any]]:
     return [{"repeat": r, **child(ws, "cylinder", r)} for r in (1, 3, 9)]
 
 
-def loglog_svg(points: list[list[float]], path: Path) -> None:
+def loglog_svg(points: list[list[float]], path: Path, noise: str) -> None:
     """A small log-log plot of median error against n, with the 1/sqrt(n) slope for reference."""
     from cellscan.reports.figures import loglog_svg as plot
 
+    label = {"d415": "D415 noise", "paper": "sigma = 5 mm"}[noise]
     plot(
         points,
         path,
         "observations n per point",
         "median |error| (mm)",
-        "merged error against n (part A, D415 noise)",
+        f"merged error against n (part A, {label})",
     )
 
 
@@ -277,12 +281,13 @@ def main() -> None:
         result["memory"] = memory_rows(args.frames)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")
-    d415 = next(
-        r
-        for r in result["accuracy"]
-        if r["scene"] == "part_a" and r["noise"] == "d415" and r["method"] == "cylinder"
-    )
-    loglog_svg(d415["error_vs_n"], args.out.with_name("merge_error_vs_n.svg"))
+    for noise, name in (("d415", "merge_error_vs_n.svg"), ("paper", "merge_error_vs_n_paper.svg")):
+        row = next(
+            r
+            for r in result["accuracy"]
+            if r["scene"] == "part_a" and r["noise"] == noise and r["method"] == "cylinder"
+        )
+        loglog_svg(row["error_vs_n"], args.out.with_name(name), noise)
     print(json.dumps({k: v for k, v in result.items() if k != "accuracy"}, indent=1))
 
 
