@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +21,8 @@ from cellscan.recordings.sim.scan import d415_intrinsics
 from cellscan.recordings.synthetic import pose
 from cellscan.stages.merge import CylinderMerge, CylinderSettings, MergeSettings, kernels, merge
 from cellscan.stages.merge.ply import read_ply, write_ply
-from cellscan.stages.merge.source import PosedFrame
+from cellscan.stages.merge.source import MergeError, PosedFrame
+from cellscan.stages.merge.stage import read_ahead
 
 CAMERA = d415_intrinsics(424, 240)
 DOWN = pose((0.0, 0.0, 0.35), (np.pi, 0.0, 0.0))  # optical z pointing down at the z = 0 plane
@@ -360,3 +363,27 @@ def test_cli_merge_runs_skips_and_needs_ingest(tmp_path: Path) -> None:
     assert (params["normal_radius_m"], params["min_points"], params["neighbours"]) == (0.016, 5, "cylinder")
     bad = CliRunner().invoke(cli, ["merge", "-o", str(ws), "--bbox", "1,2,3"])
     assert bad.exit_code == 1 and "--bbox: expected xmin,ymin,zmin,xmax,ymax,zmax" in bad.output
+
+
+def test_frames_are_read_ahead_in_order_within_bounds_and_their_errors_raised() -> None:
+    pulled: list[int] = []
+
+    def source() -> Iterator[int]:
+        for i in range(100):
+            pulled.append(i)
+            yield i
+
+    ahead = read_ahead(source(), 4)
+    assert [next(ahead) for _ in range(3)] == [0, 1, 2]
+    time.sleep(0.3)
+    assert len(pulled) <= 3 + 4 + 1  # taken, queued, and one in the reader's hand
+    ahead.close()
+
+    def failing() -> Iterator[int]:
+        yield 1
+        raise MergeError("frame 2: no depth")
+
+    ahead = read_ahead(failing(), 2)
+    assert next(ahead) == 1
+    with pytest.raises(MergeError, match="frame 2: no depth"):
+        next(ahead)

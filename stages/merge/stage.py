@@ -8,11 +8,13 @@ pick instead).
 
 from __future__ import annotations
 
+import queue
+import threading
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Generator, Iterable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar, cast
 
 import numpy as np
 import pyarrow as pa
@@ -23,6 +25,7 @@ from cellscan.stages.merge.cylinder import CylinderMerge, CylinderSettings, Voxe
 from cellscan.stages.merge.ply import write_ply
 from cellscan.stages.merge.source import MergeError, PosedFrame, ingest_frames, read_camera
 
+T = TypeVar("T")
 Method = Literal["cylinder", "append", "append_range", "tsdf"]
 METHODS: tuple[Method, ...] = ("cylinder", "append", "append_range", "tsdf")
 OUTPUTS = ("cloud.ply", "voxels.parquet")
@@ -87,7 +90,7 @@ def merge_frames(
         merger = CylinderMerge(camera, settings.cylinder)
         batch: list[PosedFrame] = []
         done = 0
-        for frame in frames:
+        for frame in read_ahead(frames, 2 * merger.threads):
             batch.append(frame)
             if len(batch) == merger.threads:
                 merger.add_many(batch)
@@ -98,6 +101,45 @@ def merge_frames(
         merger.add_many(batch)
         return merger.finish()
     return _baseline(settings.method, _counted(frames, progress), camera, settings.cylinder)
+
+
+def read_ahead(frames: Iterable[T], depth: int) -> Generator[T, None, None]:
+    """The frames, read ahead by a background thread into a queue of ``depth``.
+
+    Reading a frame (Parquet, zstd) takes about a seventh of the merge's time and releases the GIL:
+    read in the merge's own thread, it ran while the merge's threads waited. The queue bounds what
+    is held; an error of the source is raised here, in the consumer, when its turn comes.
+    """
+    items: queue.Queue[object] = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+    end = object()
+
+    def put(item: object) -> bool:
+        while not stop.is_set():
+            try:
+                items.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def fill() -> None:
+        try:
+            for frame in frames:
+                if not put(frame):
+                    return
+            put(end)
+        except BaseException as exc:  # handed over to the consumer, raised there
+            put(exc)
+
+    threading.Thread(target=fill, name="merge-read-ahead", daemon=True).start()
+    try:
+        while (item := items.get()) is not end:
+            if isinstance(item, BaseException):
+                raise item
+            yield cast(T, item)
+    finally:
+        stop.set()
 
 
 def _baseline(method: Method, frames: Iterable[PosedFrame], camera: Any, s: CylinderSettings) -> VoxelCloud:
