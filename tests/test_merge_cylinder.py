@@ -203,15 +203,19 @@ def oblique_plane_frames(
     return frames
 
 
+PAPER_SIGMA = 0.005  # the paper's conservative D415 noise: large enough to show sigma^2 biases
+
+
+def paper_noise(frames: list[PosedFrame], **settings: object) -> CylinderMerge:
+    """The merge of frames at sigma = 5 mm with the neighbourhood such noise needs."""
+    return run(frames, buffer_s=0.5, normal_radius_m=0.016, **settings)
+
+
 def test_an_oblique_view_of_a_plane_is_not_biased() -> None:
     # Noise along rays 40 degrees off the normal also moves points sideways, in and out of the
     # cylinder, but symmetrically: the centroids stay on the plane, with sigma cos(40 deg) / sqrt(n).
     sigma, tilt = 0.005, 40.0
-    settings = CylinderSettings(buffer_s=0.5, normal_radius_m=0.016, min_range_m=0.2, max_range_m=0.6)
-    merger = CylinderMerge(CAMERA, settings)
-    for frame in oblique_plane_frames(40, sigma, tilt):
-        merger.add(frame)
-    cloud = merger.finish()
+    cloud = paper_noise(oblique_plane_frames(40, sigma, tilt), min_range_m=0.2, max_range_m=0.6).finish()
     near = np.all(np.abs(cloud.points[:, :2]) < 0.03, axis=1) & (cloud.n > 30)
     assert near.sum() > 500
     z = cloud.points[near, 2]
@@ -219,14 +223,6 @@ def test_an_oblique_view_of_a_plane_is_not_biased() -> None:
     normalised = np.abs(z) * np.sqrt(cloud.n[near]) / (sigma * np.cos(np.radians(tilt)))
     assert np.median(normalised) == pytest.approx(0.674, abs=0.1)
     assert np.median(cloud.normals[near, 2]) > 0.9998
-
-
-PAPER_SIGMA = 0.005  # the paper's conservative D415 noise: large enough to show sigma^2 biases
-
-
-def paper_noise(frames: list[PosedFrame], **settings: object) -> CylinderMerge:
-    """The merge of frames at sigma = 5 mm with the neighbourhood such noise needs."""
-    return run(frames, buffer_s=0.5, normal_radius_m=0.016, **settings)
 
 
 def test_a_plane_seen_head_on_is_not_pulled_towards_the_camera() -> None:
@@ -256,11 +252,8 @@ def test_a_cylinder_partly_hidden_by_a_nearer_surface_does_not_bias_its_voxel() 
     # camera, so the cylinder gets only points pushed beyond the plane (-1.4 mm without the test that
     # the pixels at the cylinder's ends see its plane; voxels inside the shadow at -3 mm).
     height, tilt = 0.030, 40.0
-    settings = CylinderSettings(buffer_s=0.5, normal_radius_m=0.016, min_range_m=0.2, max_range_m=0.6)
-    merger = CylinderMerge(CAMERA, settings)
-    for frame in oblique_plane_frames(40, PAPER_SIGMA, tilt, overhang_m=height):
-        merger.add(frame)
-    cloud = merger.finish()
+    frames = oblique_plane_frames(40, PAPER_SIGMA, tilt, overhang_m=height)
+    cloud = paper_noise(frames, min_range_m=0.2, max_range_m=0.6).finish()
     p = cloud.points
     plane = (np.abs(p[:, 2]) < 0.008) & (np.abs(p[:, 1]) < 0.03) & (cloud.n > 10)
     shadow_edge = -height * np.tan(np.radians(tilt))

@@ -268,15 +268,14 @@ def accuracy_in_range(
         :func:`accuracy`'s keys; the same prefixed ``in_range_`` for the observable points; and
         ``in_range_share``, the fraction of the points that are observable.
     """
-    if len(points) == 0:
-        empty = _summary(np.empty(0))
-        return {**empty, **{f"in_range_{k}": v for k, v in empty.items()}, "in_range_share": math.nan}
-    distance, closest, _, normals = surface.exact(points)
-    keep = observable(surface, closest, normals, poses, camera, min_range, max_range, stride)
+    distance, keep = np.empty(0), np.zeros(0, dtype=bool)
+    if len(points):
+        distance, closest, _, normals = surface.exact(points)
+        keep = observable(surface, closest, normals, poses, camera, min_range, max_range, stride)
     return {
         **_summary(distance),
         **{f"in_range_{k}": v for k, v in _summary(distance[keep]).items()},
-        "in_range_share": float(keep.mean()),
+        "in_range_share": float(keep.mean()) if len(keep) else math.nan,
     }
 
 
