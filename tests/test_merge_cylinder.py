@@ -304,6 +304,39 @@ def test_deterministic_and_thread_count_independent() -> None:
     np.testing.assert_allclose(a.points, b.points, atol=1e-12)
 
 
+class WholeTable(CylinderMerge):
+    """The merge whose new voxels' pass tries every pixel against the whole axis table."""
+
+    def _limits_around(self, first: int) -> np.ndarray:
+        return self.limits
+
+    def _append(self, *args: np.ndarray) -> None:
+        super()._append(*args)
+        self.round_lists = None
+
+
+def test_the_new_voxels_pass_over_their_own_table_and_box_changes_nothing() -> None:
+    frames = plane_frames(24, 0.002)
+    for i, frame in enumerate(frames):  # the camera travels, so every round finds new surface
+        frame.base_T_camera[0, 3] += 0.003 * i
+    fast, whole = (
+        CylinderMerge(CAMERA, CylinderSettings(buffer_s=0.2)),
+        WholeTable(CAMERA, CylinderSettings(buffer_s=0.2)),
+    )
+    voxels_so_far = []
+    for frame in frames:
+        if fast.round_start is not None and frame.stamp_ns - fast.round_start >= 0.2e9:
+            voxels_so_far.append(fast.n_voxels)
+        fast.add(frame)
+        whole.add(frame)
+    a, b = fast.finish(), whole.finish()
+    assert len(voxels_so_far) >= 3 and voxels_so_far[-1] > voxels_so_far[1] > 0  # later rounds add voxels
+    np.testing.assert_array_equal(a.keys, b.keys)
+    np.testing.assert_array_equal(a.points, b.points)
+    np.testing.assert_array_equal(a.n, b.n)
+    np.testing.assert_array_equal(a.sigma, b.sigma)
+
+
 def test_ply_round_trip_and_open3d_reads_it(tmp_path: Path) -> None:
     columns = {
         "x": np.array([0.1, 0.2]),

@@ -42,7 +42,7 @@ from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
@@ -108,6 +108,15 @@ class CylinderSettings:
     neighbours: Neighbours = "axis"
 
 
+class AxisLists(NamedTuple):
+    """An axis table: each voxel key -> its list of the voxels whose cylinder passes through it."""
+
+    keys: np.ndarray  # hash keys
+    ids: np.ndarray  # hash values: the key's list number
+    start: np.ndarray  # (K + 1,) where each list starts in ``voxel``
+    voxel: np.ndarray  # the lists' voxels, list by list
+
+
 @dataclass
 class VoxelCloud:
     """The merged cloud: one row per surface voxel (base frame, metres)."""
@@ -165,9 +174,10 @@ class _Pending:
         return self.keys[filled][order], self.stats[self.vals[filled][order]]
 
     def clear(self) -> None:
-        self.keys.fill(k.EMPTY)
-        self.vals.fill(k.EMPTY)
-        self.stats.fill(0.0)
+        # Only the filled slots and the used rows hold data: rewriting just those spares a pass over
+        # the whole table (about 100 MB at 1280x720) every round. Values are read only beside their key.
+        self.keys[self.keys != k.EMPTY] = k.EMPTY
+        self.stats[: self.used] = 0.0
         self.used = 0
 
 
@@ -197,6 +207,9 @@ class CylinderMerge:
         self.n_links = 0
         self.list_start = np.zeros(1, np.int64)
         self.list_voxel = np.zeros(0, np.int64)
+        # The lists of the round's new voxels alone, for the pass that gives them the round's points:
+        # a table that small stays in cache, where the whole one misses on most pixels' lookups.
+        self.round_lists: AxisLists | None = None
         # Every point summed at initialisation time, in coarse cells a quarter of normal_radius_m a side,
         # kept so that a voxel initialised late still gets its normal from all the surface around it.
         self.factor = max(1, round(settings.normal_radius_m / (HOOD_CELLS_PER_RADIUS * settings.voxel_m)))
@@ -266,35 +279,53 @@ class CylinderMerge:
 
     # --- per-frame pass ----------------------------------------------------------------------
 
-    def _pass(self, frames: list[PosedFrame], first_voxel: int, collect: bool) -> None:
+    def _pass(
+        self,
+        frames: list[PosedFrame],
+        first_voxel: int,
+        collect: bool,
+        lists: AxisLists | None = None,
+        limits: np.ndarray | None = None,
+    ) -> None:
         for pend in self.pending:
             pend.grow_if_needed(self.camera.width * self.camera.height // 4 + 1024)
         jobs = [(frame, slot) for slot, frame in enumerate(frames)]
+
+        def run(job: tuple[PosedFrame, int]) -> tuple[int, int, int]:
+            return self._run(job[0], job[1], first_voxel, collect, lists, limits)
+
         if self.pool is not None and len(jobs) > 1:
-            results = list(self.pool.map(lambda job: self._run(job[0], job[1], first_voxel, collect), jobs))
+            results = list(self.pool.map(run, jobs))
         else:
-            results = [self._run(frame, slot, first_voxel, collect) for frame, slot in jobs]
+            results = [run(job) for job in jobs]
         for (in_range, used, pend_used), (_, slot) in zip(results, jobs, strict=True):
             if collect:
                 self.counts["points_in_range"] += in_range
                 self.pending[slot].used = pend_used
             self.counts["points_used"] += used
 
-    def _run(self, frame: PosedFrame, slot: int, first_voxel: int, collect: bool) -> tuple[int, int, int]:
+    def _run(
+        self,
+        frame: PosedFrame,
+        slot: int,
+        first_voxel: int,
+        collect: bool,
+        lists: AxisLists | None,
+        limits: np.ndarray | None,
+    ) -> tuple[int, int, int]:
         pend = self.pending[slot]
+        if lists is None:
+            lists = AxisLists(self.akeys, self.aids, self.list_start, self.list_voxel)
         return k.accumulate_frame(
             frame.depth,
             frame.scale,
             self.rays,
             np.ascontiguousarray(frame.base_T_camera, np.float64),
-            self.limits,
+            self.limits if limits is None else limits,
             self.s.voxel_m,
             self.s.radius_m,
             self.s.height_m / 2,
-            self.akeys,
-            self.aids,
-            self.list_start,
-            self.list_voxel,
+            *lists,
             self.gate,
             self.active[: self.n_voxels],
             first_voxel,
@@ -316,14 +347,30 @@ class CylinderMerge:
         first = self.n_voxels
         self._initialise(*self._merged_pending())
         if self.n_voxels > first:
+            limits = self._limits_around(first)
             for start in range(0, len(self.buffer), self.threads):
-                self._pass(self.buffer[start : start + self.threads], first_voxel=first, collect=False)
+                batch = self.buffer[start : start + self.threads]
+                self._pass(batch, first_voxel=first, collect=False, lists=self.round_lists, limits=limits)
             self._apply(first)
+        self.round_lists = None
         for pend in self.pending:
             pend.clear()
         self.buffer.clear()
         self.round_start = None
         self.counts["rounds"] += 1
+
+    def _limits_around(self, first: int) -> np.ndarray:
+        """The limits with the box cut to the voxels from ``first`` on, widened by r.
+
+        The kernel drops points h / 2 beyond the box, and no point further than h / 2 + r from every
+        one of these voxels' centroids is in their cylinders: the pass that gives them the round's
+        points then skips the pixels that cannot reach them before looking them up.
+        """
+        limits = self.limits.copy()
+        centroids = self.centroid[first : self.n_voxels]
+        limits[2:5] = np.maximum(limits[2:5], centroids.min(axis=0) - self.s.radius_m)
+        limits[5:8] = np.minimum(limits[5:8], centroids.max(axis=0) + self.s.radius_m)
+        return limits
 
     def _apply(self, first: int) -> None:
         """Add the threads' accumulators to the voxels from ``first`` on; move their centroids (eq. 11)."""
@@ -357,8 +404,10 @@ class CylinderMerge:
         keys = np.concatenate([p[0] for p in parts])
         stats = np.concatenate([p[1] for p in parts])
         unique, inverse = np.unique(keys, return_inverse=True)
-        merged = np.zeros((len(unique), STAT_COLUMNS))
-        np.add.at(merged, inverse, stats)
+        # A key is in at most one row per thread, so the order of these sums cannot change them.
+        merged = np.column_stack(
+            [np.bincount(inverse, stats[:, c], len(unique)) for c in range(STAT_COLUMNS)]
+        )
         return unique, merged
 
     def _initialise(self, keys: np.ndarray, stats: np.ndarray) -> None:
@@ -486,6 +535,8 @@ class CylinderMerge:
             self.s.neighbours == "cylinder",
         )
         self._link(akeys, owners)
+        if first:  # with no older voxels the whole table is the new voxels' own
+            self.round_lists = _lists_of(akeys, owners)
 
     def _link(self, keys: np.ndarray, owners: np.ndarray) -> None:
         """Add (key -> voxel) entries to the axis table and lay its lists out again."""
@@ -542,6 +593,14 @@ class CylinderMerge:
             bound95=1.96 * sigma_model / root + self.s.omega_m,
             counts=counts,
         )
+
+
+def _lists_of(keys: np.ndarray, owners: np.ndarray) -> AxisLists:
+    """An axis table of (key, voxel) entries alone."""
+    table_keys, table_ids = _table(1 << int(np.ceil(np.log2(max(4 * len(keys), 16)))))
+    ids = np.empty(len(keys), np.int64)
+    _, n_lists = k.register_keys(keys, table_keys, table_ids, 0, ids, 0)
+    return AxisLists(table_keys, table_ids, *k.build_lists(ids, owners, n_lists))
 
 
 def _along_normal(sums: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
