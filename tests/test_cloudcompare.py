@@ -127,9 +127,11 @@ def test_merged_cloud_against_the_part_mesh(tmp_path: Path) -> None:
         tmp_path, "-O", "measured.ply", "-O", "part.stl", "-C2M_DIST", "-SAVE_CLOUDS", "FILE", "out.asc"
     )
     ours_cc, _ = deviations(cc[:, :3], Reference(Path("part_a"), mesh, np.asarray(mesh.vertices), None))
-    assert abs(ours_cc.mean() - cc[:, 3].mean()) < 1e-6
-    # Point by point too: Embree's float32 closest points alone were tens of um off on thin triangles.
+    # Point by point: Embree's float32 closest points alone were tens of um off on thin triangles.
     np.testing.assert_allclose(np.abs(ours_cc), np.abs(cc[:, 3]), atol=1e-6)
     # The sign is ill-defined where part A's overlapping solids share faces (non-manifold): a few
-    # points there may get the other sign than CloudCompare's.
-    assert np.mean(np.sign(ours_cc) == np.sign(cc[:, 3])) > 0.995
+    # points there may get the other sign than CloudCompare's, so the signed means are compared
+    # over the others (a millimetre point of either sign moves a mean over all by microns).
+    same = np.sign(ours_cc) == np.sign(cc[:, 3])
+    assert np.mean(same) > 0.995
+    assert abs(ours_cc[same].mean() - cc[same, 3].mean()) < 1e-6

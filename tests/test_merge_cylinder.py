@@ -263,6 +263,51 @@ def test_a_cylinder_partly_hidden_by_a_nearer_surface_does_not_bias_its_voxel() 
     assert abs(float(np.mean(p[plane & (p[:, 0] > 0.0), 2]))) < 0.15e-3
 
 
+def step_frames(n: int, sigma: float, step_m: float, tilt_deg: float, seed: int = 0) -> list[PosedFrame]:
+    """Frames of a floor z = 0 (x < 0) beside a block whose top is z = ``step_m`` (x >= 0), seen from
+    above the block along a view tilted ``tilt_deg`` off the normal: the block shades the floor
+    from the wall out to ``step_m`` tan(tilt)."""
+    rng = np.random.default_rng(seed)
+    tilt = np.radians(tilt_deg)
+    frames = []
+    for i in range(n):
+        x, y = rng.uniform(-0.004, 0.004, 2) + np.array([-0.015, 0.0])  # centred 15 mm off the wall
+        view = look_at(np.array([x + 0.37 * np.sin(tilt), y, 0.37 * np.cos(tilt)]), np.array([x, y, 0.0]))
+        rays = CAMERA.rays @ view[:3, :3].T
+        ox, oz = view[0, 3], view[2, 3]
+        top = (step_m - oz) / rays[..., 2]
+        wall = -ox / rays[..., 0]
+        floor = -oz / rays[..., 2]
+        wall_z = oz + wall * rays[..., 2]
+        on_wall = (wall_z >= 0.0) & (wall_z <= step_m)
+        depth = np.where(ox + top * rays[..., 0] >= 0.0, top, np.where(on_wall, wall, floor))
+        depth += sigma * rng.standard_normal(depth.shape)
+        frames.append(PosedFrame(i, i * FPS_NS, depth.astype(np.float32), 1.0, view))
+    return frames
+
+
+@pytest.mark.parametrize("gate", ["hybrid", "ray"])
+def test_a_floor_beside_a_step_is_not_lifted_by_its_shadow(gate: str) -> None:
+    # Seen from above a 10 mm step, the floor is shaded out to 8.4 mm from the wall. Just beyond, the
+    # rays that would bring the near half of the noise into a floor voxel's cylinder meet the step
+    # instead, so the point rule sees the noise above the floor only: +1.5 mm (gate="point"; the
+    # block's top within 20 mm of its edge: -0.4 mm). The rays through the voxel itself reach the
+    # floor, and the ray rule takes only those.
+    step, tilt = 0.010, 40.0
+    frames = step_frames(40, PAPER_SIGMA, step, tilt)
+    cloud = paper_noise(frames, min_range_m=0.2, max_range_m=0.6, gate=gate).finish()
+    p, n = cloud.points, cloud.n
+    shade = -step * np.tan(np.radians(tilt))
+    beside = (p[:, 0] < shade - 0.001) & (p[:, 0] > shade - 0.008) & (np.abs(p[:, 1]) < 0.02) & (n > 10)
+    beside &= np.abs(p[:, 2]) < 0.005
+    assert beside.sum() > 30
+    assert abs(float(np.mean(p[beside, 2]))) < 0.3e-3
+    top = (p[:, 0] > 0.002) & (p[:, 0] < 0.02) & (np.abs(p[:, 1]) < 0.02) & (n > 10)
+    top &= np.abs(p[:, 2] - step) < 0.005
+    assert top.sum() > 100
+    assert abs(float(np.mean(p[top, 2])) - step) < 0.15e-3
+
+
 def test_frames_that_see_a_surface_beyond_the_range_do_not_bias_its_start() -> None:
     # Every other frame sees the plane 5 mm beyond the far limit: its samples reach the cut at the limit
     # widened by h / 2 only on their near side, which pulled new voxels' starts by +0.67 mm (and the
@@ -384,9 +429,10 @@ def test_cli_merge_runs_skips_and_needs_ingest(tmp_path: Path) -> None:
     assert json.loads((ws / "merge" / "manifest.json").read_text())["parameters"]["voxel_m"] == 0.003
     assert "up to date" in CliRunner().invoke(cli, ["merge", "-o", str(ws), "--voxel", "0.003"]).output
     noisy = ["merge", "-o", str(ws), "--voxel", "0.003", "--normal-radius", "0.016", "--min-points", "5"]
-    assert CliRunner().invoke(cli, [*noisy, "--neighbours", "cylinder"]).exit_code == 0
+    assert CliRunner().invoke(cli, [*noisy, "--neighbours", "cylinder", "--gate", "point"]).exit_code == 0
     params = json.loads((ws / "merge" / "manifest.json").read_text())["parameters"]
     assert (params["normal_radius_m"], params["min_points"], params["neighbours"]) == (0.016, 5, "cylinder")
+    assert params["gate"] == "point"
     bad = CliRunner().invoke(cli, ["merge", "-o", str(ws), "--bbox", "1,2,3"])
     assert bad.exit_code == 1 and "--bbox: expected xmin,ymin,zmin,xmax,ymax,zmax" in bad.output
 

@@ -86,6 +86,12 @@ def settings_from(opts: dict[str, Any]) -> MergeSettings:
     help="N_i: the voxels on a voxel's axis (paper) or all its cylinder reaches (exact, slower) [axis].",
 )
 @click.option(
+    "--gate",
+    type=click.Choice(["hybrid", "point", "ray"]),
+    help="Which points a voxel's cylinder takes: those within r of its axis (point, the paper's rule), "
+    "those whose pixel ray meets its plane within r (ray), or ray for noisy voxels only [hybrid].",
+)
+@click.option(
     "--follow",
     type=click.Path(exists=True, path_type=Path),
     help="Merge this recording live while the replay driver plays it (no ingest needed).",

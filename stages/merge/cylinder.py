@@ -31,6 +31,12 @@ noisy voxel takes a frame only if its whole cylinder is in the image and unocclu
 voxel's start takes a point only where the surface, not the point, is in range, and is fitted again
 to a cylinder of points along the normal where a sphere's lean towards its centre would show.
 
+Those corrections serve the paper's rule, which takes the points lying in the cylinder. By default
+(``gate="hybrid"``) a noisy voxel takes instead the pixels whose rays meet its plane within r of
+its centroid (``accumulate_rays``): which pixels count then does not depend on their noise, and a
+shadow or another face near the voxel, which takes away one side of the noise the point rule would
+gather from the rays around it, cannot bias it.
+
 Centroids follow eq. 11, the (weighted) running mean of the points their cylinder accepted. Per voxel
 the merge keeps n (points accepted), the spread sigma of their offsets along the normal, and the predicted
 uncertainty dz_o = 0.68 sigma / sqrt(n) + omega (eq. 15) and a 95 % bound 1.96 sigma / sqrt(n) + omega,
@@ -58,6 +64,7 @@ MIN_NEIGHBOURHOOD = 30
 NOISY = 1.0
 MIN_SPREAD_POINTS = 10  # points a voxel's own spread needs to decide whether it is noisy
 Neighbours = Literal["axis", "cylinder"]
+Gate = Literal["point", "ray", "hybrid"]
 GATE_COLUMNS = 8  # centroid, normal, noisy and an unused column: a voxel's gate in one 64-byte row
 # Cells of the neighbourhood table per normal radius: fine enough that the cells whose centres are
 # within the radius make a fair sphere.
@@ -89,6 +96,16 @@ class CylinderSettings:
             cylinder reaches beside the axis wherever the axis runs off a voxel's centre, so ``axis``
             loses those points, unevenly along a slightly tilted axis (a small bias: 0.01 mm at D415
             noise, 0.04 mm at sigma = 5 mm on part A); ``cylinder`` keeps them at 1.5x the time.
+        gate: Which points a voxel's cylinder takes. ``"point"``: those within r of its axis and h / 2
+            of its plane, the paper's rule. ``"ray"``: those whose pixel's ray meets its plane within
+            r of the centroid, and lie within h / 2 of the plane. ``"hybrid"``: ray for noisy voxels
+            (spread along the normal above r), point for the others. Where the noise exceeds r, a
+            point in the cylinder came along its ray from surface up to (h / 2) tan(view angle) away,
+            so the point rule averages the noise of rays that meet the surface around the voxel, and
+            wherever a shadow or another face takes part of those rays the noise it sees is
+            one-sided (the table beside a plate: +2 mm at sigma = 5 mm); the ray rule takes only the
+            rays through the voxel. Where the noise is below r the two agree, and the point rule
+            keeps a point that a nearby face's ray would bring in off its own surface.
     """
 
     voxel_m: float = 0.002
@@ -106,6 +123,7 @@ class CylinderSettings:
     bbox_max: tuple[float, float, float] | None = None
     threads: int = 2
     neighbours: Neighbours = "axis"
+    gate: Gate = "hybrid"
 
 
 class AxisLists(NamedTuple):
@@ -210,6 +228,7 @@ class CylinderMerge:
         # The lists of the round's new voxels alone, for the pass that gives them the round's points:
         # a table that small stays in cache, where the whole one misses on most pixels' lookups.
         self.round_lists: AxisLists | None = None
+        self.no_lists = AxisLists(*_table(16), np.zeros(1, np.int64), np.zeros(0, np.int64))
         # Every point summed at initialisation time, in coarse cells a quarter of normal_radius_m a side,
         # kept so that a voxel initialised late still gets its normal from all the surface around it.
         self.factor = max(1, round(settings.normal_radius_m / (HOOD_CELLS_PER_RADIUS * settings.voxel_m)))
@@ -314,30 +333,41 @@ class CylinderMerge:
         limits: np.ndarray | None,
     ) -> tuple[int, int, int]:
         pend = self.pending[slot]
-        if lists is None:
+        image = (frame.depth, frame.scale, self.rays, np.ascontiguousarray(frame.base_T_camera, np.float64))
+        if self.s.gate == "ray":
+            lists = self.no_lists  # every voxel takes its rays: the pixels only feed new voxels
+        elif lists is None:
             lists = AxisLists(self.akeys, self.aids, self.list_start, self.list_voxel)
-        return k.accumulate_frame(
-            frame.depth,
-            frame.scale,
-            self.rays,
-            np.ascontiguousarray(frame.base_T_camera, np.float64),
-            self.limits if limits is None else limits,
-            self.s.voxel_m,
-            self.s.radius_m,
-            self.s.height_m / 2,
-            *lists,
-            self.gate,
-            self.active[: self.n_voxels],
-            first_voxel,
-            self.acc[slot],
-            self.vkeys,
-            self.vvals,
-            pend.keys,
-            pend.vals,
-            pend.stats,
-            pend.used,
-            collect,
-        )
+        voxels = (self.gate, self.active[: self.n_voxels], first_voxel, self.acc[slot])
+        in_range, used, pend_used = 0, 0, pend.used
+        if collect or self.s.gate != "ray":
+            in_range, used, pend_used = k.accumulate_frame(
+                *image,
+                self.limits if limits is None else limits,
+                self.s.voxel_m,
+                self.s.radius_m,
+                self.s.height_m / 2,
+                *lists,
+                *voxels,
+                self.vkeys,
+                self.vvals,
+                pend.keys,
+                pend.vals,
+                pend.stats,
+                pend.used,
+                collect,
+                self.s.gate == "hybrid",
+            )
+        if self.s.gate != "point":
+            used += k.accumulate_rays(
+                *image,
+                self.limits,
+                self.s.radius_m,
+                self.s.height_m / 2,
+                *voxels,
+                self.s.gate == "hybrid",
+            )
+        return in_range, used, pend_used
 
     # --- end of round ------------------------------------------------------------------------
 

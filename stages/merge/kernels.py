@@ -232,6 +232,7 @@ def accumulate_frame(
     pend_stats: np.ndarray,
     pend_used: int,
     collect_pending: bool,
+    noisy_by_ray: bool = False,
 ) -> tuple[int, int, int]:
     """Apply the cylinder rule of one frame's points to the voxels' accumulators.
 
@@ -269,6 +270,7 @@ def accumulate_frame(
             strict limits.
         pend_used: Rows of ``pend_stats`` in use.
         collect_pending: Accumulate points of unknown voxels into the pending table.
+        noisy_by_ray: Leave noisy voxels out (``accumulate_rays`` updates them: ``gate="hybrid"``).
 
     Returns:
         (points in range, points that updated a voxel, pending rows used).
@@ -335,7 +337,7 @@ def accumulate_frame(
             hit = False
             for e in range(lo, hi):
                 j = list_voxel[e]
-                if j < first_voxel:
+                if j < first_voxel or (noisy_by_ray and gate[j, NOISY_COLUMN] != 0.0):
                     continue
                 if view[j] == 0:
                     view[j] = 2
@@ -788,3 +790,88 @@ def insert_all(table_keys: np.ndarray, table_vals: np.ndarray, keys: np.ndarray,
     """Insert keys[i] -> first + i."""
     for i in range(keys.shape[0]):
         insert(table_keys, table_vals, keys[i], np.int64(first + i))
+
+
+@nb.njit(cache=True, nogil=True)
+def accumulate_rays(
+    depth: np.ndarray,
+    scale: float,
+    rays: np.ndarray,
+    pose: np.ndarray,
+    limits: np.ndarray,
+    radius: float,
+    half_height: float,
+    gate: np.ndarray,
+    active: np.ndarray,
+    first_voxel: int,
+    acc: np.ndarray,
+    noisy_only: bool,
+) -> int:
+    """The cylinder rule applied where each pixel's ray meets a voxel's plane (``gate="ray"``).
+
+    A pixel's point counts for voxel j when its ray crosses j's plane within r of the centroid and
+    the point lies within h / 2 of the plane. Which pixels count then does not depend on their depth
+    noise, so no density weight is needed, and rays that would have carried noise in from the surface
+    around the voxel (where another face, or a shadow, makes that noise one-sided) do not count. Each
+    voxel in range of this camera is projected into the image and only the pixels around it are read.
+
+    Returns:
+        The (pixel, voxel) pairs accepted.
+    """
+    height, width = depth.shape
+    fx, fy, cx, cy = limits[12], limits[13], limits[14], limits[15]
+    r2 = radius * radius
+    cam0, cam1, cam2 = pose[0, 3], pose[1, 3], pose[2, 3]
+    used = 0
+    for j in range(first_voxel, active.shape[0]):
+        if not active[j] or (noisy_only and gate[j, NOISY_COLUMN] == 0.0):
+            continue
+        g = gate[j]
+        c0, c1, c2 = g[0], g[1], g[2]
+        if not (
+            limits[2] <= c0 <= limits[5] and limits[3] <= c1 <= limits[6] and limits[4] <= c2 <= limits[7]
+        ):
+            continue
+        d0, d1, d2 = c0 - cam0, c1 - cam1, c2 - cam2
+        zc = d0 * pose[0, 2] + d1 * pose[1, 2] + d2 * pose[2, 2]
+        if not limits[0] <= zc <= limits[1]:
+            continue
+        uc = fx * (d0 * pose[0, 0] + d1 * pose[1, 0] + d2 * pose[2, 0]) / zc + cx
+        vc = fy * (d0 * pose[0, 1] + d1 * pose[1, 1] + d2 * pose[2, 1]) / zc + cy
+        reach = int(max(fx, fy) * radius / zc) + 2
+        u_lo, u_hi = max(int(uc) - reach, 0), min(int(uc) + reach, width - 1)
+        v_lo, v_hi = max(int(vc) - reach, 0), min(int(vc) + reach, height - 1)
+        if u_lo > u_hi or v_lo > v_hi:
+            continue
+        n0, n1, n2 = g[3], g[4], g[5]
+        height_c = d0 * n0 + d1 * n1 + d2 * n2  # the plane's offset from the camera along n
+        for v in range(v_lo, v_hi + 1):
+            for u in range(u_lo, u_hi + 1):
+                z = depth[v, u] * scale
+                if not z > 0.0:
+                    continue
+                a, b = rays[v, u, 0], rays[v, u, 1]
+                w0 = pose[0, 0] * a + pose[0, 1] * b + pose[0, 2]
+                w1 = pose[1, 0] * a + pose[1, 1] * b + pose[1, 2]
+                w2 = pose[2, 0] * a + pose[2, 1] * b + pose[2, 2]
+                slope = w0 * n0 + w1 * n1 + w2 * n2
+                if abs(slope) < 1e-9:
+                    continue
+                t = height_c / slope  # the depth at which the ray meets the plane
+                e0, e1, e2 = t * w0 - d0, t * w1 - d1, t * w2 - d2
+                if e0 * e0 + e1 * e1 + e2 * e2 > r2:
+                    continue
+                s = (z - t) * slope
+                if abs(s) > half_height:
+                    continue
+                q0, q1, q2 = z * w0 - d0, z * w1 - d1, z * w2 - d2
+                row = acc[j]
+                row[0] += 1.0
+                row[1] += 1.0
+                row[2] += q0
+                row[3] += q1
+                row[4] += q2
+                row[5] += s
+                row[6] += s * s
+                used += 1
+    return used

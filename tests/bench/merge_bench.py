@@ -31,8 +31,14 @@ from typing import Any
 import numpy as np
 
 BENCH_DIR = Path(__file__).resolve().parents[2] / "bench" / "work"
-# cylinder_full: the cylinder merge with neighbours="cylinder" (N_i = every voxel the cylinder reaches).
-METHODS = ("cylinder", "cylinder_full", "tsdf", "tsdf_range", "append", "append_range")
+# cylinder: the default (gate="hybrid"); cylinder_point: gate="point", the paper's rule for every voxel;
+# cylinder_full: neighbours="cylinder" (N_i = every voxel the cylinder reaches).
+METHODS = ("cylinder", "cylinder_point", "cylinder_full", "tsdf", "tsdf_range", "append", "append_range")
+CYLINDER_VARIANTS = {
+    "cylinder": {},
+    "cylinder_point": {"gate": "point"},
+    "cylinder_full": {"neighbours": "cylinder"},
+}
 ACCURACY_SCENES = ("part_a", "part_b", "part_c", "part_d", "plate")
 
 
@@ -87,8 +93,8 @@ def merged(ws: Path, method: str, noise: str) -> tuple[Any, float]:
         options = baselines.BaselineSettings(voxel_m=cyl.voxel_m, tsdf_trunc_m=trunc)
         cloud = baselines.tsdf(frames, camera, options, range_filter=method == "tsdf_range")
     else:
-        if method == "cylinder_full":
-            method, cyl = "cylinder", dataclasses.replace(cyl, neighbours="cylinder")
+        if method in CYLINDER_VARIANTS:
+            method, cyl = "cylinder", dataclasses.replace(cyl, **CYLINDER_VARIANTS[method])  # type: ignore[arg-type]
         cloud = merge_frames(frames, camera, MergeSettings(method, cyl))  # type: ignore[arg-type]
     seconds = time.perf_counter() - t0
     cloud.points = cloud.points - GRID_OFFSET_M
@@ -178,8 +184,8 @@ if method == "tsdf_range":
     cloud = baselines.tsdf(frames(), camera, baselines.BaselineSettings(), range_filter=True)
     n = cloud.frames
 else:
-    neighbours = "cylinder" if method == "cylinder_full" else "axis"
-    settings = MergeSettings(method.removesuffix("_full"), CylinderSettings(neighbours=neighbours))
+    variant = {"cylinder_full": {"neighbours": "cylinder"}, "cylinder_point": {"gate": "point"}}.get(method, {})
+    settings = MergeSettings("tsdf" if method == "tsdf" else "cylinder", CylinderSettings(**variant))
     cloud = merge_frames(frames(), camera, settings)
     n = cloud.counts["frames"]
 dt = time.perf_counter() - t0
@@ -204,7 +210,7 @@ def child(ws: Path, method: str, repeat: int = 1) -> dict[str, float]:
     }
 
 
-SPEED_METHODS = ("cylinder", "cylinder_full", "tsdf", "tsdf_range")
+SPEED_METHODS = ("cylinder", "cylinder_point", "cylinder_full", "tsdf", "tsdf_range")
 SPEED_RUNS = 3  # this shared machine's speed drifts by 20-30 % within minutes: median of interleaved runs
 
 
@@ -229,6 +235,7 @@ def speed_rows(frames: int) -> list[dict[str, Any]]:
         # that adds none is not run again. An optimistic figure for a long scan of new surface.
         result["cylinder_2700_frames"] = child(ws, "cylinder", 9)
         result["cylinder_over_tsdf"] = round(result["cylinder"]["fps"] / result["tsdf"]["fps"], 2)
+        result["cylinder_point_over_tsdf"] = round(result["cylinder_point"]["fps"] / result["tsdf"]["fps"], 2)
         result["cylinder_full_over_tsdf"] = round(result["cylinder_full"]["fps"] / result["tsdf"]["fps"], 2)
         result["cylinder_over_tsdf_range"] = round(result["cylinder"]["fps"] / result["tsdf_range"]["fps"], 2)
         rows.append(result)
