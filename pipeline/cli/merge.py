@@ -89,7 +89,7 @@ def settings_from(opts: dict[str, Any]) -> MergeSettings:
     "--gate",
     type=click.Choice(["hybrid", "point", "ray"]),
     help="Which points a voxel's cylinder takes: those within r of its axis (point, the paper's rule), "
-    "those whose pixel ray meets its plane within r (ray), or ray for noisy voxels only [hybrid].",
+    "those whose pixel ray meets its plane within r (ray), or ray where the spread exceeds 2 r [hybrid].",
 )
 @click.option(
     "--follow",

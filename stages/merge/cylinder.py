@@ -32,10 +32,10 @@ voxel's start takes a point only where the surface, not the point, is in range, 
 to a cylinder of points along the normal where a sphere's lean towards its centre would show.
 
 Those corrections serve the paper's rule, which takes the points lying in the cylinder. By default
-(``gate="hybrid"``) a noisy voxel takes instead the pixels whose rays meet its plane within r of
-its centroid (``accumulate_rays``): which pixels count then does not depend on their noise, and a
-shadow or another face near the voxel, which takes away one side of the noise the point rule would
-gather from the rays around it, cannot bias it.
+(``gate="hybrid"``) a voxel whose spread along the normal is above 2 r takes instead the pixels
+whose rays meet its plane within r of its centroid (``accumulate_rays``): which pixels count then
+does not depend on their noise, and a shadow or another face near the voxel, which takes away one
+side of the noise the point rule would gather from the rays around it, cannot bias it.
 
 Centroids follow eq. 11, the (weighted) running mean of the points their cylinder accepted. Per voxel
 the merge keeps n (points accepted), the spread sigma of their offsets along the normal, and the predicted
@@ -62,10 +62,13 @@ MIN_NEIGHBOURHOOD = 30
 # A voxel is noisy when its points' spread along the normal exceeds this share of the cylinder radius:
 # then noise moves points sideways across the cylinder, and the tests of its one-sided effects count.
 NOISY = 1.0
+# gate="hybrid" gives a voxel the ray rule when its spread exceeds this share of r: above r it is
+# noisy, but a spread of r to 2 r at low depth noise comes from an edge, where the point rule is better.
+RAY_SPREAD = 2.0
 MIN_SPREAD_POINTS = 10  # points a voxel's own spread needs to decide whether it is noisy
 Neighbours = Literal["axis", "cylinder"]
 Gate = Literal["point", "ray", "hybrid"]
-GATE_COLUMNS = 8  # centroid, normal, noisy and an unused column: a voxel's gate in one 64-byte row
+GATE_COLUMNS = 8  # centroid, normal, noisy and ray flags: a voxel's gate in one 64-byte row
 # Cells of the neighbourhood table per normal radius: fine enough that the cells whose centres are
 # within the radius make a fair sphere.
 HOOD_CELLS_PER_RADIUS = 4
@@ -98,8 +101,8 @@ class CylinderSettings:
             noise, 0.04 mm at sigma = 5 mm on part A); ``cylinder`` keeps them at 1.5x the time.
         gate: Which points a voxel's cylinder takes. ``"point"``: those within r of its axis and h / 2
             of its plane, the paper's rule. ``"ray"``: those whose pixel's ray meets its plane within
-            r of the centroid, and lie within h / 2 of the plane. ``"hybrid"``: ray for noisy voxels
-            (spread along the normal above r), point for the others. Where the noise exceeds r, a
+            r of the centroid, and lie within h / 2 of the plane. ``"hybrid"``: ray for the voxels
+            whose spread along the normal is above 2 r, point for the others. Where the noise exceeds r, a
             point in the cylinder came along its ray from surface up to (h / 2) tan(view angle) away,
             so the point rule averages the noise of rays that meet the surface around the voxel, and
             wherever a shadow or another face takes part of those rays the noise it sees is
@@ -238,7 +241,7 @@ class CylinderMerge:
         self.n_hood = 0
         self.keys = np.zeros(0, np.int64)
         self.anchor = np.zeros((0, 3))
-        self.gate = np.zeros((0, GATE_COLUMNS))  # centroid, normal, noisy: one cache line a voxel
+        self.gate = np.zeros((0, GATE_COLUMNS))  # centroid, normal, noisy, ray: one cache line a voxel
         self.active = np.zeros(0, np.bool_)
         self.sums = np.zeros((0, ACC_COLUMNS))
         self.threads = max(1, settings.threads)
@@ -425,6 +428,7 @@ class CylinderMerge:
         known = np.flatnonzero(sums[:, 0] >= MIN_SPREAD_POINTS)
         _, variance = _along_normal(sums[known])
         self.gate[first + known, k.NOISY_COLUMN] = variance > (NOISY * self.s.radius_m) ** 2
+        self.gate[first + known, k.RAY_COLUMN] = variance > (RAY_SPREAD * self.s.radius_m) ** 2
         for acc in self.acc:
             acc[first : self.n_voxels] = 0.0
 
@@ -475,7 +479,9 @@ class CylinderMerge:
         k.claim_all(self.vkeys, self.vvals, keys[claimed])
         self.counts["claimed"] = self.counts.get("claimed", 0) + int(claimed.sum())
         keep = ~claimed
-        self._append(keys[keep], centroid[keep], normal[keep], stats[keep, 0], noisy[keep])
+        self._append(
+            keys[keep], centroid[keep], normal[keep], stats[keep, 0], noisy[keep], np.sqrt(least[keep])
+        )
 
     def _recentre(
         self, keys: np.ndarray, own: np.ndarray, start: np.ndarray, normal: np.ndarray, noisy: np.ndarray
@@ -530,6 +536,7 @@ class CylinderMerge:
         normal: np.ndarray,
         strength: np.ndarray,
         noisy: np.ndarray,
+        spread: np.ndarray,
     ) -> None:
         first, count = self.n_voxels, len(keys)
         self._reserve(first + count)
@@ -537,6 +544,7 @@ class CylinderMerge:
         self.keys[block], self.centroid[block], self.anchor[block] = keys, centroid, centroid
         self.normal[block], self.active[block] = normal, True
         self.gate[block, k.NOISY_COLUMN] = noisy
+        self.gate[block, k.RAY_COLUMN] = spread > RAY_SPREAD * self.s.radius_m
         self.n_voxels = first + count
         k.insert_all(self.vkeys, self.vvals, keys, first)
         all_strength = np.zeros(self.n_voxels)

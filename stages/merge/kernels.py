@@ -16,6 +16,7 @@ nb.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]  # type: ignore
 
 EMPTY = np.int64(-1)
 NOISY_COLUMN = 6  # gate: 1.0 where the voxel is noisy (its points spread along the normal beyond r)
+RAY_COLUMN = 7  # gate: 1.0 where gate="hybrid" gives the voxel the ray rule (spread beyond 2 r)
 MAX_WEIGHT = 2.0  # the density weights' bound, either way
 LOCAL_REACH = 2  # pixels: the stencil of _local_depth
 STRICT_COLUMN = 13  # pending stats: count of the points within the strict limits
@@ -254,8 +255,8 @@ def accumulate_frame(
         list_start: (K + 1,) where each list starts in ``list_voxel`` (the lists are contiguous, so
             a point's candidates load together instead of one pointer after another).
         list_voxel: The voxels of each list: those whose cylinder passes through the key's voxel.
-        gate: (V, 8) each voxel's cylinder: centroid (3), normal (3), noisy flag, an unused column
-            (one cache line a row). The centroids are fixed during a round: they are the gate centres.
+        gate: (V, 8) each voxel's cylinder: centroid (3), normal (3), noisy flag, ray flag (one
+            cache line a row). The centroids are fixed during a round: they are the gate centres.
         active: (V,) voxel is kept (not suppressed), one entry per voxel so far.
         first_voxel: Only voxels with an id at least this are updated.
         acc: (V, 7) accumulators: count, then weighted: sum(w), sum(w (x - c)) (3), sum(w s),
@@ -270,7 +271,8 @@ def accumulate_frame(
             strict limits.
         pend_used: Rows of ``pend_stats`` in use.
         collect_pending: Accumulate points of unknown voxels into the pending table.
-        noisy_by_ray: Leave noisy voxels out (``accumulate_rays`` updates them: ``gate="hybrid"``).
+        noisy_by_ray: Leave the voxels flagged in RAY_COLUMN out (``accumulate_rays`` updates them:
+            ``gate="hybrid"``).
 
     Returns:
         (points in range, points that updated a voxel, pending rows used).
@@ -337,7 +339,7 @@ def accumulate_frame(
             hit = False
             for e in range(lo, hi):
                 j = list_voxel[e]
-                if j < first_voxel or (noisy_by_ray and gate[j, NOISY_COLUMN] != 0.0):
+                if j < first_voxel or (noisy_by_ray and gate[j, RAY_COLUMN] != 0.0):
                     continue
                 if view[j] == 0:
                     view[j] = 2
@@ -824,7 +826,7 @@ def accumulate_rays(
     cam0, cam1, cam2 = pose[0, 3], pose[1, 3], pose[2, 3]
     used = 0
     for j in range(first_voxel, active.shape[0]):
-        if not active[j] or (noisy_only and gate[j, NOISY_COLUMN] == 0.0):
+        if not active[j] or (noisy_only and gate[j, RAY_COLUMN] == 0.0):
             continue
         g = gate[j]
         c0, c1, c2 = g[0], g[1], g[2]
