@@ -233,7 +233,7 @@ def accumulate_frame(
     pend_stats: np.ndarray,
     pend_used: int,
     collect_pending: bool,
-    noisy_by_ray: bool = False,
+    skip_ray_voxels: bool = False,
 ) -> tuple[int, int, int]:
     """Apply the cylinder rule of one frame's points to the voxels' accumulators.
 
@@ -271,8 +271,8 @@ def accumulate_frame(
             strict limits.
         pend_used: Rows of ``pend_stats`` in use.
         collect_pending: Accumulate points of unknown voxels into the pending table.
-        noisy_by_ray: Leave the voxels flagged in RAY_COLUMN out (``accumulate_rays`` updates them:
-            ``gate="hybrid"``).
+        skip_ray_voxels: Leave the voxels flagged in RAY_COLUMN out (``accumulate_rays`` updates
+            them: ``gate="hybrid"``).
 
     Returns:
         (points in range, points that updated a voxel, pending rows used).
@@ -339,7 +339,7 @@ def accumulate_frame(
             hit = False
             for e in range(lo, hi):
                 j = list_voxel[e]
-                if j < first_voxel or (noisy_by_ray and gate[j, RAY_COLUMN] != 0.0):
+                if j < first_voxel or (skip_ray_voxels and gate[j, RAY_COLUMN] != 0.0):
                     continue
                 if view[j] == 0:
                     view[j] = 2
@@ -807,7 +807,7 @@ def accumulate_rays(
     active: np.ndarray,
     first_voxel: int,
     acc: np.ndarray,
-    noisy_only: bool,
+    flagged_only: bool,
 ) -> int:
     """The cylinder rule applied where each pixel's ray meets a voxel's plane (``gate="ray"``).
 
@@ -816,6 +816,9 @@ def accumulate_rays(
     noise, so no density weight is needed, and rays that would have carried noise in from the surface
     around the voxel (where another face, or a shadow, makes that noise one-sided) do not count. Each
     voxel in range of this camera is projected into the image and only the pixels around it are read.
+
+    With ``flagged_only`` only the voxels flagged in RAY_COLUMN are updated (``gate="hybrid"``),
+    without it all (``gate="ray"``); the other arguments are ``accumulate_frame``'s.
 
     Returns:
         The (pixel, voxel) pairs accepted.
@@ -826,7 +829,7 @@ def accumulate_rays(
     cam0, cam1, cam2 = pose[0, 3], pose[1, 3], pose[2, 3]
     used = 0
     for j in range(first_voxel, active.shape[0]):
-        if not active[j] or (noisy_only and gate[j, RAY_COLUMN] == 0.0):
+        if not active[j] or (flagged_only and gate[j, RAY_COLUMN] == 0.0):
             continue
         g = gate[j]
         c0, c1, c2 = g[0], g[1], g[2]
@@ -846,6 +849,7 @@ def accumulate_rays(
         if u_lo > u_hi or v_lo > v_hi:
             continue
         n0, n1, n2 = g[3], g[4], g[5]
+        row = acc[j]
         height_c = d0 * n0 + d1 * n1 + d2 * n2  # the plane's offset from the camera along n
         for v in range(v_lo, v_hi + 1):
             for u in range(u_lo, u_hi + 1):
@@ -867,7 +871,6 @@ def accumulate_rays(
                 if abs(s) > half_height:
                     continue
                 q0, q1, q2 = z * w0 - d0, z * w1 - d1, z * w2 - d2
-                row = acc[j]
                 row[0] += 1.0
                 row[1] += 1.0
                 row[2] += q0
