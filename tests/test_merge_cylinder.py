@@ -308,6 +308,40 @@ def test_a_floor_beside_a_step_is_not_lifted_by_its_shadow(gate: str) -> None:
     assert abs(float(np.mean(p[top, 2])) - step) < 0.15e-3
 
 
+def test_the_ray_rule_averages_the_rays_within_its_own_radius() -> None:
+    # The ray rule's radius sets the patch of surface each voxel averages: at sigma = 5 mm twice the
+    # radius takes four times the rays and halves the noise of the centroids.
+    frames = plane_frames(30, PAPER_SIGMA, seed=4)
+    rms, n = {}, {}
+    for radius in (0.001, 0.002):
+        cloud = paper_noise(frames, gate="ray", ray_radius_m=radius).finish()
+        near = central(cloud.points) & (cloud.n > 20)
+        assert near.sum() > 1000
+        rms[radius] = float(np.sqrt(np.mean(cloud.points[near, 2] ** 2)))
+        n[radius] = float(np.median(cloud.n[near]))
+    assert 3.4 < n[0.002] / n[0.001] < 4.6
+    assert 0.4 < rms[0.002] / rms[0.001] < 0.6
+    for radius, error in rms.items():  # each centroid the mean of its n points: sigma / sqrt(n)
+        assert error * np.sqrt(n[radius]) / PAPER_SIGMA == pytest.approx(1.0, abs=0.2)
+
+
+@pytest.mark.parametrize(("free_space_m", "kept"), [(0.003, False), (1.0, True)])
+def test_a_voxel_the_cameras_see_through_is_left_out(free_space_m: float, kept: bool) -> None:
+    # A 40 mm patch 15 mm above the plane in the first round, gone after it: its voxels keep their
+    # points (the plane's are beyond h / 2 of them), but every later view sees the plane through them.
+    frames = plane_frames(45, PAPER_SIGMA, seed=5)
+    rng = np.random.default_rng(6)
+    for frame in frames[:15]:
+        hit = 0.335 * CAMERA.rays
+        patch = (np.abs(hit[..., 0] - frame.base_T_camera[0, 3]) < 0.02) & (np.abs(hit[..., 1]) < 0.02)
+        noisy = 0.335 + PAPER_SIGMA * rng.standard_normal(patch.sum())
+        frame.depth[patch] = noisy.astype(np.float32)
+    cloud = paper_noise(frames, free_space_m=free_space_m).finish()
+    above = int(np.sum(cloud.points[:, 2] > 0.010))
+    assert above > 150 if kept else above < 20  # a few at the patch's rim stay
+    assert (cloud.counts["voxels_seen_through"] > 150) != kept
+
+
 def test_frames_that_see_a_surface_beyond_the_range_do_not_bias_its_start() -> None:
     # Every other frame sees the plane 5 mm beyond the far limit: its samples reach the cut at the limit
     # widened by h / 2 only on their near side, which pulled new voxels' starts by +0.67 mm (and the
@@ -429,12 +463,33 @@ def test_cli_merge_runs_skips_and_needs_ingest(tmp_path: Path) -> None:
     assert json.loads((ws / "merge" / "manifest.json").read_text())["parameters"]["voxel_m"] == 0.003
     assert "up to date" in CliRunner().invoke(cli, ["merge", "-o", str(ws), "--voxel", "0.003"]).output
     noisy = ["merge", "-o", str(ws), "--voxel", "0.003", "--normal-radius", "0.016", "--min-points", "5"]
-    assert CliRunner().invoke(cli, [*noisy, "--neighbours", "cylinder", "--gate", "point"]).exit_code == 0
+    chosen = ["--neighbours", "cylinder", "--gate", "point", "--ray-radius", "0.003"]
+    assert CliRunner().invoke(cli, [*noisy, *chosen]).exit_code == 0
     params = json.loads((ws / "merge" / "manifest.json").read_text())["parameters"]
     assert (params["normal_radius_m"], params["min_points"], params["neighbours"]) == (0.016, 5, "cylinder")
-    assert params["gate"] == "point"
+    assert (params["gate"], params["ray_radius_m"]) == ("point", 0.003)
     bad = CliRunner().invoke(cli, ["merge", "-o", str(ws), "--bbox", "1,2,3"])
     assert bad.exit_code == 1 and "--bbox: expected xmin,ymin,zmin,xmax,ymax,zmax" in bad.output
+    bad = CliRunner().invoke(cli, ["merge", "-o", str(ws), "--ray-radius", "-0.001"])
+    assert bad.exit_code == 1
+    assert bad.output.strip() == "Error: merge setting ray_radius_m is -0.001; expected a positive value"
+
+
+@pytest.mark.parametrize(
+    ("settings", "message"),
+    [
+        ({"radius_m": 0.0}, "merge setting radius_m is 0.0; expected a positive value"),
+        (
+            {"min_range_m": 0.5},
+            "merge settings min_range_m 0.5 and max_range_m 0.45; expected 0 <= min_range_m",
+        ),
+        ({"threads": 0}, "merge setting threads is 0; expected at least 1"),
+        ({"omega_m": -1e-3}, "merge settings omega_m -0.001 and camera_sigma_m None; expected omega_m >= 0"),
+    ],
+)
+def test_settings_no_merge_can_run_with_are_refused(settings: dict[str, float], message: str) -> None:
+    with pytest.raises(MergeError, match=message):
+        CylinderSettings(**settings)  # type: ignore[arg-type]
 
 
 def test_frames_are_read_ahead_in_order_within_bounds_and_their_errors_raised() -> None:

@@ -55,6 +55,19 @@ def settings_from(opts: dict[str, Any]) -> MergeSettings:
 @click.option("--min-range", "min_range_m", type=float, help="Nearest acceptable depth in m [0.30].")
 @click.option("--max-range", "max_range_m", type=float, help="Farthest acceptable depth in m [0.45].")
 @click.option("--radius", "radius_m", type=float, help="Cylinder radius r in m [0.001].")
+@click.option(
+    "--ray-radius",
+    "ray_radius_m",
+    type=float,
+    help="The ray rule's r: how far from the centroid a pixel's ray may meet the voxel's plane in m [0.002].",
+)
+@click.option(
+    "--free-space",
+    "free_space_m",
+    type=float,
+    help="Leave out a ray-rule voxel whose centroid the cameras see through (mean depth residual "
+    "beyond this, in m) [0.003].",
+)
 @click.option("--height", "height_m", type=float, help="Cylinder height h in m [0.020].")
 @click.option("--buffer", "buffer_s", type=float, help="Round (live buffer) length in s [5].")
 @click.option(
@@ -89,7 +102,8 @@ def settings_from(opts: dict[str, Any]) -> MergeSettings:
     "--gate",
     type=click.Choice(["hybrid", "point", "ray"]),
     help="Which points a voxel's cylinder takes: those within r of its axis (point, the paper's rule), "
-    "those whose pixel ray meets its plane within r (ray), or ray where the spread exceeds 2 r [hybrid].",
+    "those whose pixel ray meets its plane within --ray-radius (ray), or ray where the spread exceeds 2 r "
+    "[hybrid].",
 )
 @click.option(
     "--follow",

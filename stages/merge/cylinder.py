@@ -54,10 +54,12 @@ import numpy as np
 
 from cellscan.recordings.camera import CameraIntrinsics
 from cellscan.stages.merge import kernels as k
-from cellscan.stages.merge.source import PosedFrame
+from cellscan.stages.merge.source import MergeError, PosedFrame
 
 STAT_COLUMNS = 14
-ACC_COLUMNS = 7  # count, then weighted: weight, offsets (3), along the normal, its square
+# count, then weighted: weight, offsets (3), along the normal, its square; then the ray rule's views
+# of the centroid and the offsets (3) of the points seen through it (kernels.RESIDUAL_COLUMN)
+ACC_COLUMNS = 11
 MIN_NEIGHBOURHOOD = 30
 # A voxel is noisy when its points' spread along the normal exceeds this share of the cylinder radius:
 # then noise moves points sideways across the cylinder, and the tests of its one-sided effects count.
@@ -66,6 +68,7 @@ NOISY = 1.0
 # noisy, but a spread of r to 2 r at low depth noise comes from an edge, where the point rule is better.
 RAY_SPREAD = 2.0
 MIN_SPREAD_POINTS = 10  # points a voxel's own spread needs to decide whether it is noisy
+MIN_RESIDUAL_VIEWS = 5  # views of its centroid the free-space test needs to judge a voxel
 Neighbours = Literal["axis", "cylinder"]
 Gate = Literal["point", "ray", "hybrid"]
 GATE_COLUMNS = 8  # centroid, normal, noisy and ray flags: a voxel's gate in one 64-byte row
@@ -83,6 +86,14 @@ class CylinderSettings:
         min_range_m: Nearest acceptable depth.
         max_range_m: Farthest acceptable depth.
         radius_m: Cylinder radius r (paper: 1 mm).
+        ray_radius_m: The ray rule's r: how far from the centroid a pixel's ray may meet the voxel's
+            plane. It sets how much surface each voxel averages where the noise is high (the voxel's
+            own 2 mm rather than the paper's 1 mm: at sigma = 5 mm four times the rays, half the noise).
+        free_space_m: A voxel that takes the ray rule is left out of the cloud when the mean of the
+            points seen through its centroid (the pixel it projects to in each view, clipped to h / 2
+            along the ray; views where a surface hides it left out) lies further than this from it:
+            the cameras see through it, so it is a noise voxel off the surface (at sigma = 5 mm,
+            edges and small features leave voxels with wrong normals up to h / 2 off).
         height_m: Cylinder height h (paper: 3 sigma + 5 mm = 20 mm).
         buffer_s: Length of a round (live buffer), seconds of frame stamps.
         min_points: Points within the strict range and box a voxel needs in a round to be initialised.
@@ -115,6 +126,8 @@ class CylinderSettings:
     min_range_m: float = 0.30
     max_range_m: float = 0.45
     radius_m: float = 0.001
+    ray_radius_m: float = 0.002
+    free_space_m: float = 0.003
     height_m: float = 0.020
     buffer_s: float = 5.0
     min_points: int = 3
@@ -127,6 +140,34 @@ class CylinderSettings:
     threads: int = 2
     neighbours: Neighbours = "axis"
     gate: Gate = "hybrid"
+
+    def __post_init__(self) -> None:
+        """Reject values no merge can run with, so a typo fails here and not as an empty cloud."""
+        lengths = (
+            "voxel_m",
+            "radius_m",
+            "ray_radius_m",
+            "free_space_m",
+            "height_m",
+            "buffer_s",
+            "normal_radius_m",
+        )
+        for name in lengths:
+            if not getattr(self, name) > 0:
+                raise MergeError(f"merge setting {name} is {getattr(self, name)}; expected a positive value")
+        if not 0 <= self.min_range_m < self.max_range_m:
+            raise MergeError(
+                f"merge settings min_range_m {self.min_range_m} and max_range_m {self.max_range_m}; "
+                "expected 0 <= min_range_m < max_range_m"
+            )
+        for name in ("min_points", "min_observations", "threads"):
+            if not getattr(self, name) >= 1:
+                raise MergeError(f"merge setting {name} is {getattr(self, name)}; expected at least 1")
+        if not self.omega_m >= 0 or not (self.camera_sigma_m is None or self.camera_sigma_m > 0):
+            raise MergeError(
+                f"merge settings omega_m {self.omega_m} and camera_sigma_m {self.camera_sigma_m}; "
+                "expected omega_m >= 0 and camera_sigma_m > 0 (or unset)"
+            )
 
 
 class AxisLists(NamedTuple):
@@ -365,7 +406,7 @@ class CylinderMerge:
             used += k.accumulate_rays(
                 *image,
                 self.limits,
-                self.s.radius_m,
+                self.s.ray_radius_m,
                 self.s.height_m / 2,
                 *voxels,
                 self.s.gate == "hybrid",
@@ -421,6 +462,9 @@ class CylinderMerge:
         sums[:, 2:5] += total[:, 2:5] + weight[:, None] * shift
         sums[:, 5] += s + weight * along
         sums[:, 6] += total[:, 6] + 2.0 * along * s + weight * along**2
+        views = total[:, k.RESIDUAL_COLUMN]
+        sums[:, k.RESIDUAL_COLUMN] += views
+        sums[:, k.RESIDUAL_COLUMN + 1 :] += total[:, k.RESIDUAL_COLUMN + 1 :] + views[:, None] * shift
         seen = sums[:, 1] > 0
         self.centroid[block][seen] = self.anchor[block][seen] + sums[seen, 2:5] / sums[seen, 1:2]
         # Once enough points are in, their own spread says whether the voxel is noisy: the start's
@@ -614,6 +658,11 @@ class CylinderMerge:
         v = self.n_voxels
         sums = self.sums[:v]
         keep = self.active[:v] & (sums[:, 0] >= max(1, self.s.min_observations))
+        views = sums[:, k.RESIDUAL_COLUMN]
+        seen = sums[:, k.RESIDUAL_COLUMN + 1 :] / np.maximum(views, 1.0)[:, None]  # from the anchor
+        gap = np.linalg.norm(self.anchor[:v] + seen - self.centroid[:v], axis=1)
+        seen_through = keep & (views >= MIN_RESIDUAL_VIEWS) & (gap > self.s.free_space_m)
+        keep &= ~seen_through
         n = sums[keep, 0]
         _, variance = _along_normal(sums[keep])
         spread = np.sqrt(np.maximum(variance, 0.0) * n / np.maximum(n - 1, 1))
@@ -621,6 +670,7 @@ class CylinderMerge:
         sigma_model = spread if self.s.camera_sigma_m is None else np.full_like(spread, self.s.camera_sigma_m)
         root = np.sqrt(n)
         counts = {**self.counts, "voxels": int(v), "points": int(keep.sum())}
+        counts["voxels_seen_through"] = int(seen_through.sum())
         return VoxelCloud(
             keys=self.keys[:v][keep],
             points=self.centroid[:v][keep].copy(),

@@ -17,6 +17,7 @@ nb.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]  # type: ignore
 EMPTY = np.int64(-1)
 NOISY_COLUMN = 6  # gate: 1.0 where the voxel is noisy (its points spread along the normal beyond r)
 RAY_COLUMN = 7  # gate: 1.0 where gate="hybrid" gives the voxel the ray rule (spread beyond 2 r)
+RESIDUAL_COLUMN = 7  # accumulator: the ray rule's views of the centroid, then the offsets (3) seen through it
 MAX_WEIGHT = 2.0  # the density weights' bound, either way
 LOCAL_REACH = 2  # pixels: the stencil of _local_depth
 STRICT_COLUMN = 13  # pending stats: count of the points within the strict limits
@@ -818,7 +819,10 @@ def accumulate_rays(
     voxel in range of this camera is projected into the image and only the pixels around it are read.
 
     With ``flagged_only`` only the voxels flagged in RAY_COLUMN are updated (``gate="hybrid"``),
-    without it all (``gate="ray"``); the other arguments are ``accumulate_frame``'s.
+    without it all (``gate="ray"``); the other arguments are ``accumulate_frame``'s. Each voxel's
+    row also counts, in RESIDUAL_COLUMN, the views of its centroid, and sums in the next three the
+    offsets from the centroid of the points that the pixel it projects to sees (clipped to h / 2
+    along the ray; views where a surface more than h / 2 in front hides it are left out).
 
     Returns:
         The (pixel, voxel) pairs accepted.
@@ -843,13 +847,25 @@ def accumulate_rays(
             continue
         uc = fx * (d0 * pose[0, 0] + d1 * pose[1, 0] + d2 * pose[2, 0]) / zc + cx
         vc = fy * (d0 * pose[0, 1] + d1 * pose[1, 1] + d2 * pose[2, 1]) / zc + cy
+        row = acc[j]
+        ui, vi = int(uc + 0.5), int(vc + 0.5)
+        if 0 <= ui < width and 0 <= vi < height:
+            z = depth[vi, ui] * scale
+            # The depth the camera sees through the centroid, behind (+) or in front (-) of it: a
+            # surface in front hides the voxel (no evidence); one far behind says it is in free space.
+            if z > 0.0 and z - zc >= -half_height:
+                seen = min(z - zc, half_height)  # along the pixel's ray, in depth units
+                a, b = rays[vi, ui, 0], rays[vi, ui, 1]
+                row[RESIDUAL_COLUMN] += 1.0
+                row[RESIDUAL_COLUMN + 1] += seen * (pose[0, 0] * a + pose[0, 1] * b + pose[0, 2])
+                row[RESIDUAL_COLUMN + 2] += seen * (pose[1, 0] * a + pose[1, 1] * b + pose[1, 2])
+                row[RESIDUAL_COLUMN + 3] += seen * (pose[2, 0] * a + pose[2, 1] * b + pose[2, 2])
         reach = int(max(fx, fy) * radius / zc) + 2
         u_lo, u_hi = max(int(uc) - reach, 0), min(int(uc) + reach, width - 1)
         v_lo, v_hi = max(int(vc) - reach, 0), min(int(vc) + reach, height - 1)
         if u_lo > u_hi or v_lo > v_hi:
             continue
         n0, n1, n2 = g[3], g[4], g[5]
-        row = acc[j]
         height_c = d0 * n0 + d1 * n1 + d2 * n2  # the plane's offset from the camera along n
         for v in range(v_lo, v_hi + 1):
             for u in range(u_lo, u_hi + 1):
