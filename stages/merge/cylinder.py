@@ -90,10 +90,12 @@ class CylinderSettings:
             plane. It sets how much surface each voxel averages where the noise is high (the voxel's
             own 2 mm rather than the paper's 1 mm: at sigma = 5 mm four times the rays, half the noise).
         free_space_m: A voxel that takes the ray rule is left out of the cloud when the mean of the
-            points seen through its centroid (the pixel it projects to in each view, clipped to h / 2
-            along the ray; views where a surface hides it left out) lies further than this from it:
-            the cameras see through it, so it is a noise voxel off the surface (at sigma = 5 mm,
-            edges and small features leave voxels with wrong normals up to h / 2 off).
+            points seen through its centroid lies further than this from it: in each view from in
+            front of its plane, the point that the pixel it projects to sees, clipped to h / 2 along
+            the ray (views where a surface more than h / 2 in front hides it are left out), taken at
+            the end of each round with the centroid that round gave. The cameras then see through
+            it: at sigma = 5 mm, edges and small features leave voxels with wrong normals up to h / 2
+            off the surface.
         height_m: Cylinder height h (paper: 3 sigma + 5 mm = 20 mm).
         buffer_s: Length of a round (live buffer), seconds of frame stamps.
         min_points: Points within the strict range and box a voxel needs in a round to be initialised.
@@ -426,12 +428,37 @@ class CylinderMerge:
                 batch = self.buffer[start : start + self.threads]
                 self._pass(batch, first_voxel=first, collect=False, lists=self.round_lists, limits=limits)
             self._apply(first)
+        if self.s.gate != "point":
+            self._free_space_pass()
         self.round_lists = None
         for pend in self.pending:
             pend.clear()
         self.buffer.clear()
         self.round_start = None
         self.counts["rounds"] += 1
+
+    def _free_space_pass(self) -> None:
+        """Add what the round's frames see through the ray-rule voxels' centroids, now they have moved.
+
+        Run at the end of the round, with the centroids its points gave, so that a view and the
+        centroid it is judged against are close; the sums are then kept from each voxel's anchor.
+        """
+        active = self.active[: self.n_voxels]
+
+        def run(job: tuple[PosedFrame, int]) -> None:
+            frame, slot = job
+            pose = np.ascontiguousarray(frame.base_T_camera, np.float64)
+            args = (self.limits, self.s.height_m / 2, self.gate, active, self.acc[slot])
+            k.seen_through(frame.depth, frame.scale, self.rays, pose, *args, self.s.gate == "hybrid")
+
+        for start in range(0, len(self.buffer), self.threads):
+            jobs = [(frame, slot) for slot, frame in enumerate(self.buffer[start : start + self.threads])]
+            if self.pool is not None and len(jobs) > 1:
+                list(self.pool.map(run, jobs))
+            else:
+                for job in jobs:
+                    run(job)
+        self._apply(0)  # no points: the centroids stay, the views are added
 
     def _limits_around(self, first: int) -> np.ndarray:
         """The limits with the box cut to the voxels from ``first`` on, widened by r.

@@ -819,10 +819,7 @@ def accumulate_rays(
     voxel in range of this camera is projected into the image and only the pixels around it are read.
 
     With ``flagged_only`` only the voxels flagged in RAY_COLUMN are updated (``gate="hybrid"``),
-    without it all (``gate="ray"``); the other arguments are ``accumulate_frame``'s. Each voxel's
-    row also counts, in RESIDUAL_COLUMN, the views of its centroid, and sums in the next three the
-    offsets from the centroid of the points that the pixel it projects to sees (clipped to h / 2
-    along the ray; views where a surface more than h / 2 in front hides it are left out).
+    without it all (``gate="ray"``); the other arguments are ``accumulate_frame``'s.
 
     Returns:
         The (pixel, voxel) pairs accepted.
@@ -847,25 +844,13 @@ def accumulate_rays(
             continue
         uc = fx * (d0 * pose[0, 0] + d1 * pose[1, 0] + d2 * pose[2, 0]) / zc + cx
         vc = fy * (d0 * pose[0, 1] + d1 * pose[1, 1] + d2 * pose[2, 1]) / zc + cy
-        row = acc[j]
-        ui, vi = int(uc + 0.5), int(vc + 0.5)
-        if 0 <= ui < width and 0 <= vi < height:
-            z = depth[vi, ui] * scale
-            # The depth the camera sees through the centroid, behind (+) or in front (-) of it: a
-            # surface in front hides the voxel (no evidence); one far behind says it is in free space.
-            if z > 0.0 and z - zc >= -half_height:
-                seen = min(z - zc, half_height)  # along the pixel's ray, in depth units
-                a, b = rays[vi, ui, 0], rays[vi, ui, 1]
-                row[RESIDUAL_COLUMN] += 1.0
-                row[RESIDUAL_COLUMN + 1] += seen * (pose[0, 0] * a + pose[0, 1] * b + pose[0, 2])
-                row[RESIDUAL_COLUMN + 2] += seen * (pose[1, 0] * a + pose[1, 1] * b + pose[1, 2])
-                row[RESIDUAL_COLUMN + 3] += seen * (pose[2, 0] * a + pose[2, 1] * b + pose[2, 2])
         reach = int(max(fx, fy) * radius / zc) + 2
         u_lo, u_hi = max(int(uc) - reach, 0), min(int(uc) + reach, width - 1)
         v_lo, v_hi = max(int(vc) - reach, 0), min(int(vc) + reach, height - 1)
         if u_lo > u_hi or v_lo > v_hi:
             continue
         n0, n1, n2 = g[3], g[4], g[5]
+        row = acc[j]
         height_c = d0 * n0 + d1 * n1 + d2 * n2  # the plane's offset from the camera along n
         for v in range(v_lo, v_hi + 1):
             for u in range(u_lo, u_hi + 1):
@@ -896,3 +881,60 @@ def accumulate_rays(
                 row[6] += s * s
                 used += 1
     return used
+
+
+@nb.njit(cache=True, nogil=True)
+def seen_through(
+    depth: np.ndarray,
+    scale: float,
+    rays: np.ndarray,
+    pose: np.ndarray,
+    limits: np.ndarray,
+    half_height: float,
+    gate: np.ndarray,
+    active: np.ndarray,
+    acc: np.ndarray,
+    flagged_only: bool,
+) -> None:
+    """What the camera sees through each voxel's centroid, for the free-space test.
+
+    Each voxel in range (with ``flagged_only``, each flagged in RAY_COLUMN) is projected into the
+    image; its row counts the view in RESIDUAL_COLUMN and adds, in the next three columns, the offset
+    from the centroid of the point its pixel sees, clipped to h / 2 along the ray. A view from behind
+    the voxel's plane, or where a surface more than h / 2 in front of the centroid hides it, says
+    nothing and is left out.
+    """
+    height, width = depth.shape
+    fx, fy, cx, cy = limits[12], limits[13], limits[14], limits[15]
+    cam0, cam1, cam2 = pose[0, 3], pose[1, 3], pose[2, 3]
+    for j in range(active.shape[0]):
+        if not active[j] or (flagged_only and gate[j, RAY_COLUMN] == 0.0):
+            continue
+        c0, c1, c2 = gate[j, 0], gate[j, 1], gate[j, 2]
+        if not (
+            limits[2] <= c0 <= limits[5] and limits[3] <= c1 <= limits[6] and limits[4] <= c2 <= limits[7]
+        ):
+            continue
+        d0, d1, d2 = c0 - cam0, c1 - cam1, c2 - cam2
+        zc = d0 * pose[0, 2] + d1 * pose[1, 2] + d2 * pose[2, 2]
+        if not limits[0] <= zc <= limits[1]:
+            continue
+        u = int(fx * (d0 * pose[0, 0] + d1 * pose[1, 0] + d2 * pose[2, 0]) / zc + cx + 0.5)
+        v = int(fy * (d0 * pose[0, 1] + d1 * pose[1, 1] + d2 * pose[2, 1]) / zc + cy + 0.5)
+        if not (0 <= u < width and 0 <= v < height):
+            continue
+        z = depth[v, u] * scale
+        if not z > 0.0 or z - zc < -half_height:
+            continue
+        a, b = rays[v, u, 0], rays[v, u, 1]
+        w0 = pose[0, 0] * a + pose[0, 1] * b + pose[0, 2]
+        w1 = pose[1, 0] * a + pose[1, 1] * b + pose[1, 2]
+        w2 = pose[2, 0] * a + pose[2, 1] * b + pose[2, 2]
+        if w0 * gate[j, 3] + w1 * gate[j, 4] + w2 * gate[j, 5] >= 0.0:
+            continue  # the camera is behind the voxel's plane: it cannot see it
+        seen = min(z - zc, half_height)  # along the pixel's ray, in depth units
+        row = acc[j]
+        row[RESIDUAL_COLUMN] += 1.0
+        row[RESIDUAL_COLUMN + 1] += seen * w0
+        row[RESIDUAL_COLUMN + 2] += seen * w1
+        row[RESIDUAL_COLUMN + 3] += seen * w2
