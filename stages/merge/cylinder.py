@@ -33,9 +33,11 @@ to a cylinder of points along the normal where a sphere's lean towards its centr
 
 Those corrections serve the paper's rule, which takes the points lying in the cylinder. By default
 (``gate="hybrid"``) a voxel whose spread along the normal is above 2 r takes instead the pixels
-whose rays meet its plane within r of its centroid (``accumulate_rays``): which pixels count then
-does not depend on their noise, and a shadow or another face near the voxel, which takes away one
-side of the noise the point rule would gather from the rays around it, cannot bias it.
+whose rays meet its plane within ``ray_radius_m`` (2 mm) of its centroid (``accumulate_rays``):
+which pixels count then does not depend on their noise, and a shadow or another face near the voxel,
+which takes away one side of the noise the point rule would gather from the rays around it, cannot
+bias it. At the end of each round such a voxel is also tested for free space (``seen_through``): one
+that the cameras see through is left out of the cloud.
 
 Centroids follow eq. 11, the (weighted) running mean of the points their cylinder accepted. Per voxel
 the merge keeps n (points accepted), the spread sigma of their offsets along the normal, and the predicted
@@ -114,14 +116,15 @@ class CylinderSettings:
             noise, 0.04 mm at sigma = 5 mm on part A); ``cylinder`` keeps them at 1.5x the time.
         gate: Which points a voxel's cylinder takes. ``"point"``: those within r of its axis and h / 2
             of its plane, the paper's rule. ``"ray"``: those whose pixel's ray meets its plane within
-            r of the centroid, and lie within h / 2 of the plane. ``"hybrid"``: ray for the voxels
-            whose spread along the normal is above 2 r, point for the others. Where the noise exceeds r, a
-            point in the cylinder came along its ray from surface up to (h / 2) tan(view angle) away,
-            so the point rule averages the noise of rays that meet the surface around the voxel, and
-            wherever a shadow or another face takes part of those rays the noise it sees is
-            one-sided (the table beside a plate: +2 mm at sigma = 5 mm); the ray rule takes only the
-            rays through the voxel. Where the noise is below r the two agree, and the point rule
-            keeps a point that a nearby face's ray would bring in off its own surface.
+            ``ray_radius_m`` of the centroid, and lie within h / 2 of the plane. ``"hybrid"``: ray
+            for the voxels whose spread along the normal is above 2 r, point for the others. Where
+            the noise exceeds r, a point in the cylinder came along its ray from surface up to
+            (h / 2) tan(view angle) away, so the point rule averages the noise of rays that meet the
+            surface around the voxel, and wherever a shadow or another face takes part of those rays
+            the noise it sees is one-sided (the table beside a plate: +2 mm at sigma = 5 mm); the
+            ray rule takes only the rays through the voxel. Where the noise is below r the two
+            agree, and the point rule keeps a point that a nearby face's ray would bring in off its
+            own surface.
     """
 
     voxel_m: float = 0.002
