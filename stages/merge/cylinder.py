@@ -59,9 +59,9 @@ from cellscan.stages.merge import kernels as k
 from cellscan.stages.merge.source import MergeError, PosedFrame
 
 STAT_COLUMNS = 14
-# count, then weighted: weight, offsets (3), along the normal, its square; then the ray rule's views
-# of the centroid and the offsets (3) of the points seen through it (kernels.RESIDUAL_COLUMN)
-ACC_COLUMNS = 11
+# count, then weighted: weight, offsets (3), along the normal, its square; then the free-space test's
+# views of the centroid and the sum of their depth residuals (kernels.RESIDUAL_COLUMN)
+ACC_COLUMNS = 9
 MIN_NEIGHBOURHOOD = 30
 # A voxel is noisy when its points' spread along the normal exceeds this share of the cylinder radius:
 # then noise moves points sideways across the cylinder, and the tests of its one-sided effects count.
@@ -91,13 +91,13 @@ class CylinderSettings:
         ray_radius_m: The ray rule's r: how far from the centroid a pixel's ray may meet the voxel's
             plane. It sets how much surface each voxel averages where the noise is high (the voxel's
             own 2 mm rather than the paper's 1 mm: at sigma = 5 mm four times the rays, half the noise).
-        free_space_m: A voxel that takes the ray rule is left out of the cloud when the mean of the
-            points seen through its centroid lies further than this from it: in each view from in
-            front of its plane, the point that the pixel it projects to sees, clipped to h / 2 along
-            the ray (views where a surface more than h / 2 in front hides it are left out), taken at
-            the end of each round with the centroid that round gave. The cameras then see through
-            it: at sigma = 5 mm, edges and small features leave voxels with wrong normals up to h / 2
-            off the surface.
+        free_space_m: A voxel that takes the ray rule is left out of the cloud when, on average, the
+            pixels its centroid projects to see a surface further than this behind or in front of
+            it (in depth; each view clipped to h / 2, views from behind its plane or where a surface
+            more than h / 2 in front hides it left out), taken at the end of each round with the
+            centroid that round gave. The cameras see through it, or a surface lies before it: at
+            sigma = 5 mm edges and small features leave voxels with wrong normals up to h / 2 off
+            the surface.
         height_m: Cylinder height h (paper: 3 sigma + 5 mm = 20 mm).
         buffer_s: Length of a round (live buffer), seconds of frame stamps.
         min_points: Points within the strict range and box a voxel needs in a round to be initialised.
@@ -444,7 +444,8 @@ class CylinderMerge:
         """Add what the round's frames see through the ray-rule voxels' centroids, now they have moved.
 
         Run at the end of the round, with the centroids its points gave, so that a view and the
-        centroid it is judged against are close; the sums are then kept from each voxel's anchor.
+        centroid it is judged against are close (at sigma = 5 mm a new voxel's start can be 1-2 mm
+        off, and a grazing view's depth then changes by that times tan(incidence)).
         """
         active = self.active[: self.n_voxels]
 
@@ -492,9 +493,7 @@ class CylinderMerge:
         sums[:, 2:5] += total[:, 2:5] + weight[:, None] * shift
         sums[:, 5] += s + weight * along
         sums[:, 6] += total[:, 6] + 2.0 * along * s + weight * along**2
-        views = total[:, k.RESIDUAL_COLUMN]
-        sums[:, k.RESIDUAL_COLUMN] += views
-        sums[:, k.RESIDUAL_COLUMN + 1 :] += total[:, k.RESIDUAL_COLUMN + 1 :] + views[:, None] * shift
+        sums[:, k.RESIDUAL_COLUMN :] += total[:, k.RESIDUAL_COLUMN :]  # depths: no anchor to move
         seen = sums[:, 1] > 0
         self.centroid[block][seen] = self.anchor[block][seen] + sums[seen, 2:5] / sums[seen, 1:2]
         # Once enough points are in, their own spread says whether the voxel is noisy: the start's
@@ -689,9 +688,8 @@ class CylinderMerge:
         sums = self.sums[:v]
         keep = self.active[:v] & (sums[:, 0] >= max(1, self.s.min_observations))
         views = sums[:, k.RESIDUAL_COLUMN]
-        seen = sums[:, k.RESIDUAL_COLUMN + 1 :] / np.maximum(views, 1.0)[:, None]  # from the anchor
-        gap = np.linalg.norm(self.anchor[:v] + seen - self.centroid[:v], axis=1)
-        seen_through = keep & (views >= MIN_RESIDUAL_VIEWS) & (gap > self.s.free_space_m)
+        residual = np.abs(sums[:, k.RESIDUAL_COLUMN + 1] / np.maximum(views, 1.0))
+        seen_through = keep & (views >= MIN_RESIDUAL_VIEWS) & (residual > self.s.free_space_m)
         keep &= ~seen_through
         n = sums[keep, 0]
         _, variance = _along_normal(sums[keep])

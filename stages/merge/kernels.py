@@ -17,7 +17,7 @@ nb.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]  # type: ignore
 EMPTY = np.int64(-1)
 NOISY_COLUMN = 6  # gate: 1.0 where the voxel is noisy (its points spread along the normal beyond r)
 RAY_COLUMN = 7  # gate: 1.0 where gate="hybrid" gives the voxel the ray rule (spread beyond 2 r)
-RESIDUAL_COLUMN = 7  # accumulator: the ray rule's views of the centroid, then the offsets (3) seen through it
+RESIDUAL_COLUMN = 7  # accumulator: the free-space test's views of a centroid, then their depth residuals' sum
 MAX_WEIGHT = 2.0  # the density weights' bound, either way
 LOCAL_REACH = 2  # pixels: the stencil of _local_depth
 STRICT_COLUMN = 13  # pending stats: count of the points within the strict limits
@@ -795,29 +795,6 @@ def insert_all(table_keys: np.ndarray, table_vals: np.ndarray, keys: np.ndarray,
         insert(table_keys, table_vals, keys[i], np.int64(first + i))
 
 
-@nb.njit(cache=True, inline="always")
-def _centroid_in_view(
-    gate: np.ndarray, active: np.ndarray, j: int, flagged_only: bool, pose: np.ndarray, limits: np.ndarray
-) -> tuple[float, float, float]:
-    """Depth and image position (z, u, v) of voxel j's centroid in a camera.
-
-    z is 0 where the voxel is not to be used: inactive, not flagged in RAY_COLUMN with
-    ``flagged_only``, or outside the box or the range.
-    """
-    if not active[j] or (flagged_only and gate[j, RAY_COLUMN] == 0.0):
-        return 0.0, 0.0, 0.0
-    c0, c1, c2 = gate[j, 0], gate[j, 1], gate[j, 2]
-    if not (limits[2] <= c0 <= limits[5] and limits[3] <= c1 <= limits[6] and limits[4] <= c2 <= limits[7]):
-        return 0.0, 0.0, 0.0
-    d0, d1, d2 = c0 - pose[0, 3], c1 - pose[1, 3], c2 - pose[2, 3]
-    zc = d0 * pose[0, 2] + d1 * pose[1, 2] + d2 * pose[2, 2]
-    if not limits[0] <= zc <= limits[1]:
-        return 0.0, 0.0, 0.0
-    uc = limits[12] * (d0 * pose[0, 0] + d1 * pose[1, 0] + d2 * pose[2, 0]) / zc + limits[14]
-    vc = limits[13] * (d0 * pose[0, 1] + d1 * pose[1, 1] + d2 * pose[2, 1]) / zc + limits[15]
-    return zc, uc, vc
-
-
 @nb.njit(cache=True, nogil=True)
 def accumulate_rays(
     depth: np.ndarray,
@@ -848,16 +825,25 @@ def accumulate_rays(
         The (pixel, voxel) pairs accepted.
     """
     height, width = depth.shape
-    fx, fy = limits[12], limits[13]
+    fx, fy, cx, cy = limits[12], limits[13], limits[14], limits[15]
     r2 = radius * radius
     cam0, cam1, cam2 = pose[0, 3], pose[1, 3], pose[2, 3]
     used = 0
     for j in range(first_voxel, active.shape[0]):
-        zc, uc, vc = _centroid_in_view(gate, active, j, flagged_only, pose, limits)
-        if zc == 0.0:
+        if not active[j] or (flagged_only and gate[j, RAY_COLUMN] == 0.0):
             continue
         g = gate[j]
-        d0, d1, d2 = g[0] - cam0, g[1] - cam1, g[2] - cam2
+        c0, c1, c2 = g[0], g[1], g[2]
+        if not (
+            limits[2] <= c0 <= limits[5] and limits[3] <= c1 <= limits[6] and limits[4] <= c2 <= limits[7]
+        ):
+            continue
+        d0, d1, d2 = c0 - cam0, c1 - cam1, c2 - cam2
+        zc = d0 * pose[0, 2] + d1 * pose[1, 2] + d2 * pose[2, 2]
+        if not limits[0] <= zc <= limits[1]:
+            continue
+        uc = fx * (d0 * pose[0, 0] + d1 * pose[1, 0] + d2 * pose[2, 0]) / zc + cx
+        vc = fy * (d0 * pose[0, 1] + d1 * pose[1, 1] + d2 * pose[2, 1]) / zc + cy
         reach = int(max(fx, fy) * radius / zc) + 2
         u_lo, u_hi = max(int(uc) - reach, 0), min(int(uc) + reach, width - 1)
         v_lo, v_hi = max(int(vc) - reach, 0), min(int(vc) + reach, height - 1)
@@ -913,17 +899,28 @@ def seen_through(
     """What the camera sees through each voxel's centroid, for the free-space test.
 
     Each voxel in range (with ``flagged_only``, each flagged in RAY_COLUMN) is projected into the
-    image; its row counts the view in RESIDUAL_COLUMN and adds, in the next three columns, the offset
-    from the centroid of the point its pixel sees, clipped to h / 2 along the ray. A view from behind
-    the voxel's plane, or where a surface more than h / 2 in front of the centroid hides it, says
-    nothing and is left out.
+    image; its row counts the view in RESIDUAL_COLUMN and adds, in the next, how far behind the
+    centroid (in depth) its pixel sees a surface, clipped to h / 2. A view from behind the voxel's
+    plane, or where a surface more than h / 2 in front of the centroid hides it, says nothing and is
+    left out.
     """
     height, width = depth.shape
+    fx, fy, cx, cy = limits[12], limits[13], limits[14], limits[15]
+    cam0, cam1, cam2 = pose[0, 3], pose[1, 3], pose[2, 3]
     for j in range(active.shape[0]):
-        zc, uc, vc = _centroid_in_view(gate, active, j, flagged_only, pose, limits)
-        if zc == 0.0:
+        if not active[j] or (flagged_only and gate[j, RAY_COLUMN] == 0.0):
             continue
-        u, v = int(uc + 0.5), int(vc + 0.5)
+        c0, c1, c2 = gate[j, 0], gate[j, 1], gate[j, 2]
+        if not (
+            limits[2] <= c0 <= limits[5] and limits[3] <= c1 <= limits[6] and limits[4] <= c2 <= limits[7]
+        ):
+            continue
+        d0, d1, d2 = c0 - cam0, c1 - cam1, c2 - cam2
+        zc = d0 * pose[0, 2] + d1 * pose[1, 2] + d2 * pose[2, 2]
+        if not limits[0] <= zc <= limits[1]:
+            continue
+        u = int(fx * (d0 * pose[0, 0] + d1 * pose[1, 0] + d2 * pose[2, 0]) / zc + cx + 0.5)
+        v = int(fy * (d0 * pose[0, 1] + d1 * pose[1, 1] + d2 * pose[2, 1]) / zc + cy + 0.5)
         if not (0 <= u < width and 0 <= v < height):
             continue
         z = depth[v, u] * scale
@@ -935,9 +932,5 @@ def seen_through(
         w2 = pose[2, 0] * a + pose[2, 1] * b + pose[2, 2]
         if w0 * gate[j, 3] + w1 * gate[j, 4] + w2 * gate[j, 5] >= 0.0:
             continue  # the camera is behind the voxel's plane: it cannot see it
-        seen = min(z - zc, half_height)  # along the pixel's ray, in depth units
-        row = acc[j]
-        row[RESIDUAL_COLUMN] += 1.0
-        row[RESIDUAL_COLUMN + 1] += seen * w0
-        row[RESIDUAL_COLUMN + 2] += seen * w1
-        row[RESIDUAL_COLUMN + 3] += seen * w2
+        acc[j, RESIDUAL_COLUMN] += 1.0
+        acc[j, RESIDUAL_COLUMN + 1] += min(z - zc, half_height)
