@@ -48,9 +48,10 @@ frames and the voxel state, never the recording.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Literal, NamedTuple
+from typing import Any, Literal, NamedTuple, TypeVar
 
 import numpy as np
 
@@ -73,6 +74,7 @@ MIN_SPREAD_POINTS = 10  # points a voxel's own spread needs to decide whether it
 MIN_RESIDUAL_VIEWS = 5  # views of its centroid the free-space test needs to judge a voxel
 Neighbours = Literal["axis", "cylinder"]
 Gate = Literal["point", "ray", "hybrid"]
+T = TypeVar("T")
 GATE_COLUMNS = 8  # centroid, normal, noisy and ray flags: a voxel's gate in one 64-byte row
 # Cells of the neighbourhood table per normal radius: fine enough that the cells whose centres are
 # within the radius make a fair sphere.
@@ -357,20 +359,23 @@ class CylinderMerge:
     ) -> None:
         for pend in self.pending:
             pend.grow_if_needed(self.camera.width * self.camera.height // 4 + 1024)
-        jobs = [(frame, slot) for slot, frame in enumerate(frames)]
 
-        def run(job: tuple[PosedFrame, int]) -> tuple[int, int, int]:
-            return self._run(job[0], job[1], first_voxel, collect, lists, limits)
+        def run(frame: PosedFrame, slot: int) -> tuple[int, int, int]:
+            return self._run(frame, slot, first_voxel, collect, lists, limits)
 
-        if self.pool is not None and len(jobs) > 1:
-            results = list(self.pool.map(run, jobs))
-        else:
-            results = [run(job) for job in jobs]
-        for (in_range, used, pend_used), (_, slot) in zip(results, jobs, strict=True):
+        results = self._map_slots(frames, run)
+        for slot, (in_range, used, pend_used) in enumerate(results):
             if collect:
                 self.counts["points_in_range"] += in_range
                 self.pending[slot].used = pend_used
             self.counts["points_used"] += used
+
+    def _map_slots(self, frames: list[PosedFrame], run: Callable[[PosedFrame, int], T]) -> list[T]:
+        """run(frame, slot) for each frame, a thread and an accumulator slot each, results in order."""
+        jobs = list(enumerate(frames))
+        if self.pool is not None and len(jobs) > 1:
+            return list(self.pool.map(lambda job: run(job[1], job[0]), jobs))
+        return [run(frame, slot) for slot, frame in jobs]
 
     def _run(
         self,
@@ -447,22 +452,20 @@ class CylinderMerge:
         centroid it is judged against are close (at sigma = 5 mm a new voxel's start can be 1-2 mm
         off, and a grazing view's depth then changes by that times tan(incidence)).
         """
-        active = self.active[: self.n_voxels]
+        v = self.n_voxels
+        active = self.active[:v]
 
-        def run(job: tuple[PosedFrame, int]) -> None:
-            frame, slot = job
+        def run(frame: PosedFrame, slot: int) -> None:
             pose = np.ascontiguousarray(frame.base_T_camera, np.float64)
             args = (self.limits, self.s.height_m / 2, self.gate, active, self.acc[slot])
             k.seen_through(frame.depth, frame.scale, self.rays, pose, *args, self.s.gate == "hybrid")
 
         for start in range(0, len(self.buffer), self.threads):
-            jobs = [(frame, slot) for slot, frame in enumerate(self.buffer[start : start + self.threads])]
-            if self.pool is not None and len(jobs) > 1:
-                list(self.pool.map(run, jobs))
-            else:
-                for job in jobs:
-                    run(job)
-        self._apply(0)  # no points: the centroids stay, the views are added
+            self._map_slots(self.buffer[start : start + self.threads], run)
+        # Depths need no anchor: the views add as they are, in the threads' fixed order.
+        self.sums[:v, k.RESIDUAL_COLUMN :] += sum(acc[:v, k.RESIDUAL_COLUMN :] for acc in self.acc)
+        for acc in self.acc:
+            acc[:v, k.RESIDUAL_COLUMN :] = 0.0
 
     def _limits_around(self, first: int) -> np.ndarray:
         """The limits with the box cut to the voxels from ``first`` on, widened by r.
@@ -493,7 +496,6 @@ class CylinderMerge:
         sums[:, 2:5] += total[:, 2:5] + weight[:, None] * shift
         sums[:, 5] += s + weight * along
         sums[:, 6] += total[:, 6] + 2.0 * along * s + weight * along**2
-        sums[:, k.RESIDUAL_COLUMN :] += total[:, k.RESIDUAL_COLUMN :]  # depths: no anchor to move
         seen = sums[:, 1] > 0
         self.centroid[block][seen] = self.anchor[block][seen] + sums[seen, 2:5] / sums[seen, 1:2]
         # Once enough points are in, their own spread says whether the voxel is noisy: the start's
