@@ -146,6 +146,29 @@ def test_every_point_in_a_cylinder_is_tried_against_its_voxel(tilt_deg: float) -
             assert (key, i) in listed
 
 
+def test_the_span_table_answers_as_the_axis_and_voxel_tables_do() -> None:
+    # The per-frame pass reads one span table in place of the axis table, its list starts and the
+    # voxel table: each key must get its own list, and KNOWN exactly where the voxel table has it.
+    rng = np.random.default_rng(7)
+    axis = rng.integers(0, 1 << 40, 3000)
+    voxels = np.concatenate([axis[:500], rng.integers(1 << 41, 1 << 42, 300)])  # some on no axis
+    axis_keys, axis_ids = np.full(1 << 13, kernels.EMPTY), np.full(1 << 13, kernels.EMPTY)
+    entries = np.concatenate([axis, axis[::3]])  # keys listed more than once: lists of 1 and 2
+    ids = np.empty(len(entries), np.int64)
+    _, n_lists = kernels.register_keys(entries, axis_keys, axis_ids, 0, ids, 0)
+    start, _ = kernels.build_lists(ids, np.arange(len(entries)), n_lists)
+    voxel_keys, voxel_vals = np.full(1 << 12, kernels.EMPTY), np.full(1 << 12, kernels.EMPTY)
+    kernels.insert_all(voxel_keys, voxel_vals, voxels, 0)
+    spans = kernels.span_table(axis_keys, axis_ids, start, voxel_keys)
+    known = set(voxels.tolist())
+    for key in [*axis.tolist(), *voxels.tolist(), *rng.integers(1 << 42, 1 << 43, 200).tolist()]:
+        span = int(kernels.span_of(spans, np.int64(key)))
+        kid = int(kernels.lookup(axis_keys, axis_ids, np.int64(key)))
+        lo, count = span & int(kernels.SPAN_LOW), (span >> kernels.SPAN_BITS) & int(kernels.SPAN_COUNT)
+        assert (lo, lo + count) == ((int(start[kid]), int(start[kid + 1])) if kid >= 0 else (0, 0))
+        assert bool(span & int(kernels.KNOWN)) == (key in known)
+
+
 def test_a_voxel_at_a_crease_stays_on_the_surfaces() -> None:
     box = o3d.geometry.TriangleMesh.create_box(0.2, 0.2, 0.1)
     box.translate((-0.1, -0.1, -0.1))  # top face z = 0, its edge at x = 0.1 under the camera's view

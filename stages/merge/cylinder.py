@@ -178,11 +178,9 @@ class CylinderSettings:
 
 
 class AxisLists(NamedTuple):
-    """An axis table: each voxel key -> its list of the voxels whose cylinder passes through it."""
+    """What the per-frame pass looks up: each voxel key -> the voxels whose cylinder passes through it."""
 
-    keys: np.ndarray  # hash keys
-    ids: np.ndarray  # hash values: the key's list number
-    start: np.ndarray  # (K + 1,) where each list starts in ``voxel``
+    spans: np.ndarray  # span table (kernels.span_table): the key's list in ``voxel``, and KNOWN
     voxel: np.ndarray  # the lists' voxels, list by list
 
 
@@ -276,10 +274,11 @@ class CylinderMerge:
         self.n_links = 0
         self.list_start = np.zeros(1, np.int64)
         self.list_voxel = np.zeros(0, np.int64)
+        # The axis and voxel tables as the per-frame pass reads them, made anew after each round's voxels.
+        self.lists = AxisLists(np.full((16, 2), k.EMPTY), np.zeros(0, np.int64))
         # The lists of the round's new voxels alone, for the pass that gives them the round's points:
         # a table that small stays in cache, where the whole one misses on most pixels' lookups.
         self.round_lists: AxisLists | None = None
-        self.no_lists = AxisLists(*_table(16), np.zeros(1, np.int64), np.zeros(0, np.int64))
         # Every point summed at initialisation time, in coarse cells a quarter of normal_radius_m a side,
         # kept so that a voxel initialised late still gets its normal from all the surface around it.
         self.factor = max(1, round(settings.normal_radius_m / (HOOD_CELLS_PER_RADIUS * settings.voxel_m)))
@@ -388,10 +387,8 @@ class CylinderMerge:
     ) -> tuple[int, int, int]:
         pend = self.pending[slot]
         image = (frame.depth, frame.scale, self.rays, np.ascontiguousarray(frame.base_T_camera, np.float64))
-        if self.s.gate == "ray":
-            lists = self.no_lists  # every voxel takes its rays: the pixels only feed new voxels
-        elif lists is None:
-            lists = AxisLists(self.akeys, self.aids, self.list_start, self.list_voxel)
+        if lists is None:
+            lists = self.lists
         voxels = (self.gate, self.active[: self.n_voxels], first_voxel, self.acc[slot])
         in_range, used, pend_used = 0, 0, pend.used
         if collect or self.s.gate != "ray":
@@ -401,10 +398,9 @@ class CylinderMerge:
                 self.s.voxel_m,
                 self.s.radius_m,
                 self.s.height_m / 2,
-                *lists,
+                lists.spans,
+                lists.voxel,
                 *voxels,
-                self.vkeys,
-                self.vvals,
                 pend.keys,
                 pend.vals,
                 pend.stats,
@@ -648,6 +644,10 @@ class CylinderMerge:
             self.s.neighbours == "cylinder",
         )
         self._link(akeys, owners)
+        axis = (self.akeys, self.aids, self.list_start)
+        if self.s.gate == "ray":  # every voxel takes its rays: the pixels only feed new voxels
+            axis = (*_table(16), np.zeros(1, np.int64))
+        self.lists = AxisLists(k.span_table(*axis, self.vkeys), self.list_voxel)
         if first:  # with no older voxels the whole table is the new voxels' own
             self.round_lists = _lists_of(akeys, owners)
 
@@ -718,7 +718,9 @@ def _lists_of(keys: np.ndarray, owners: np.ndarray) -> AxisLists:
     table_keys, table_ids = _table(1 << int(np.ceil(np.log2(max(4 * len(keys), 16)))))
     ids = np.empty(len(keys), np.int64)
     _, n_lists = k.register_keys(keys, table_keys, table_ids, 0, ids, 0)
-    return AxisLists(table_keys, table_ids, *k.build_lists(ids, owners, n_lists))
+    start, voxels = k.build_lists(ids, owners, n_lists)
+    # The new voxels' pass collects no pending points: it never asks whether a key is known.
+    return AxisLists(k.span_table(table_keys, table_ids, start, _table(16)[0]), voxels)
 
 
 def _along_normal(sums: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

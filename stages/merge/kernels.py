@@ -52,6 +52,73 @@ def slot_of(key: np.int64, mask: int) -> np.int64:
     return np.int64(((h >> np.uint64(29)) + np.uint64(local)) & np.uint64(mask))
 
 
+# Span tables: what a pixel's key needs of the axis and voxel tables, in one row of one open-addressing
+# table, (key, start | count << SPAN_BITS | KNOWN), so that a probe loads a single cache line where the
+# two tables and the list starts took four misses (a quarter of a frame's time at 1280 x 720).
+SPAN_BITS = 32
+SPAN_LOW = np.int64((1 << SPAN_BITS) - 1)
+SPAN_COUNT = np.int64((1 << 30) - 1)
+KNOWN = np.int64(1 << 62)  # the key is in the voxel table: a voxel's, or claimed
+RECENT_BITS = 13  # accumulate_frame remembers the span rows of the last keys in 2^13 slots
+
+
+@nb.njit(cache=True, inline="always")
+def span_of(spans: np.ndarray, key: np.int64) -> np.int64:
+    """A key's span (start | count << SPAN_BITS | KNOWN), or 0 for a key not in the table."""
+    mask = spans.shape[0] - 1
+    s = slot_of(key, mask)
+    while True:
+        k = spans[s, 0]
+        if k == key:
+            return np.int64(spans[s, 1])
+        if k == EMPTY:
+            return np.int64(0)
+        s = (s + 1) & mask
+
+
+@nb.njit(cache=True)
+def span_table(
+    axis_keys: np.ndarray, axis_ids: np.ndarray, list_start: np.ndarray, voxel_keys: np.ndarray
+) -> np.ndarray:
+    """The span table of an axis table and its lists, flagging the keys of ``voxel_keys`` KNOWN."""
+    filled = 0
+    for table in (axis_keys, voxel_keys):
+        for s in range(table.shape[0]):
+            filled += table[s] != EMPTY
+    capacity = 16
+    while capacity < 2 * filled:
+        capacity *= 2
+    spans = np.full((capacity, 2), EMPTY, np.int64)
+    mask = capacity - 1
+    for s in range(axis_keys.shape[0]):
+        if axis_keys[s] != EMPTY:
+            kid = axis_ids[s]
+            span = list_start[kid] | ((list_start[kid + 1] - list_start[kid]) << SPAN_BITS)
+            _put_span(spans, mask, axis_keys[s], span)
+    for s in range(voxel_keys.shape[0]):
+        if voxel_keys[s] != EMPTY:
+            _put_span(spans, mask, voxel_keys[s], KNOWN)
+    return spans
+
+
+@nb.njit(cache=True, inline="always")
+def _put_span(spans: np.ndarray, mask: int, key: np.int64, bits: np.int64) -> None:
+    """OR ``bits`` into a key's span, adding the key if new."""
+    s = slot_of(key, mask)
+    while spans[s, 0] != key and spans[s, 0] != EMPTY:
+        s = (s + 1) & mask
+    if spans[s, 0] == EMPTY:
+        spans[s, 0], spans[s, 1] = key, 0
+    spans[s, 1] |= bits
+
+
+@nb.njit(cache=True, inline="always")
+def recent_slot(key: np.int64) -> np.int64:
+    """A key's slot among accumulate_frame's recent keys (a multiplicative hash)."""
+    h = np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)
+    return np.int64(h >> np.uint64(64 - RECENT_BITS))
+
+
 @nb.njit(cache=True)
 def lookup(table_keys: np.ndarray, table_vals: np.ndarray, key: np.int64) -> np.int64:
     """Value stored for ``key``, or -1."""
@@ -219,16 +286,12 @@ def accumulate_frame(
     voxel: float,
     radius: float,
     half_height: float,
-    axis_keys: np.ndarray,
-    axis_ids: np.ndarray,
-    list_start: np.ndarray,
+    spans: np.ndarray,
     list_voxel: np.ndarray,
     gate: np.ndarray,
     active: np.ndarray,
     first_voxel: int,
     acc: np.ndarray,
-    voxel_keys: np.ndarray,
-    voxel_vals: np.ndarray,
     pend_keys: np.ndarray,
     pend_vals: np.ndarray,
     pend_stats: np.ndarray,
@@ -251,11 +314,10 @@ def accumulate_frame(
         voxel: Voxel edge, m.
         radius: Cylinder radius r.
         half_height: Half the cylinder height, h / 2.
-        axis_keys: Hash keys of the axis table (voxel key -> its list of voxels).
-        axis_ids: Hash values of the axis table: the key's list number.
-        list_start: (K + 1,) where each list starts in ``list_voxel`` (the lists are contiguous, so
-            a point's candidates load together instead of one pointer after another).
-        list_voxel: The voxels of each list: those whose cylinder passes through the key's voxel.
+        spans: (S, 2) span table (``span_table``): voxel key -> where its list starts in
+            ``list_voxel`` and how long it is, and whether the key is KNOWN (in the voxel table).
+        list_voxel: The voxels of each list: those whose cylinder passes through the key's voxel (the
+            lists are contiguous, so a point's candidates load together).
         gate: (V, 8) each voxel's cylinder: centroid (3), normal (3), noisy flag, ray flag (one
             cache line a row). The centroids are fixed during a round: they are the gate centres.
         active: (V,) voxel is kept (not suppressed), one entry per voxel so far.
@@ -263,8 +325,6 @@ def accumulate_frame(
         acc: (V, 7) accumulators: count, then weighted: sum(w), sum(w (x - c)) (3), sum(w s),
             sum(w s^2), s = (x - c) . n, relative to the gate centre c (the caller moves them to the
             voxel's anchor); w is ``_density_weight``'s, (z / z_c)^2 (a_c / a)^2 within a factor 2.
-        voxel_keys: Hash keys of the voxel table (key -> voxel id).
-        voxel_vals: Hash values of the voxel table.
         pend_keys: Hash keys of the pending table (keys of voxels not yet initialised).
         pend_vals: Hash values of the pending table (row in pend_stats).
         pend_stats: (P, 14) pending sums, weighted by (z / z_mid)^2: weight, sum x (3), sum xx^T upper
@@ -286,7 +346,12 @@ def accumulate_frame(
     inv = 1.0 / voxel
     cam = pose[:3, 3]
     m = half_height
-    last_key, lo, hi, known, row = EMPTY, 0, 0, True, EMPTY
+    last_key, lo, hi, known, row, c = EMPTY, np.int64(0), np.int64(0), True, EMPTY, np.int64(0)
+    # The answers for the keys seen lately: a voxel's pixels come back row after row of the image,
+    # and this small table stays in cache where the span table misses.
+    recent_keys = np.full(1 << RECENT_BITS, EMPTY)
+    recent_span = np.empty(1 << RECENT_BITS, np.int64)
+    recent_row = np.empty(1 << RECENT_BITS, np.int64)
     inv_mid2 = 4.0 / (limits[0] + limits[1]) ** 2
     # No point beyond h / 2 of the range can be in the cylinder of a voxel in range; new voxels' sums
     # take twice that, so the noise of a surface at the limits is not cut at two sigma (sigma = 5 mm).
@@ -331,12 +396,13 @@ def accumulate_frame(
             if key != last_key:
                 # Neighbouring pixels mostly fall in the same voxel: probe the tables once per run of them.
                 last_key = key
-                kid = lookup(axis_keys, axis_ids, key)
-                lo = hi = 0
-                if kid != EMPTY:
-                    lo, hi = list_start[kid], list_start[kid + 1]
-                known = not collect_pending or lookup(voxel_keys, voxel_vals, key) != EMPTY
-                row = EMPTY
+                c = recent_slot(key)
+                if recent_keys[c] != key:
+                    recent_keys[c], recent_span[c], recent_row[c] = key, span_of(spans, key), EMPTY
+                span, row = recent_span[c], recent_row[c]
+                lo = span & SPAN_LOW
+                hi = lo + ((span >> SPAN_BITS) & SPAN_COUNT)
+                known = not collect_pending or (span & KNOWN) != 0
             hit = False
             for e in range(lo, hi):
                 j = list_voxel[e]
@@ -381,6 +447,7 @@ def accumulate_frame(
                 continue  # table full: the caller grows it and these points are seen again next round
             if row == EMPTY:
                 row = insert(pend_keys, pend_vals, key, np.int64(n_pend))
+                recent_row[c] = row
                 if row == n_pend:
                     n_pend += 1
             q0 = x0 - ix * voxel

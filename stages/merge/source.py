@@ -84,7 +84,8 @@ def ingest_frames(ingest_dir: Path, batch: int = 16) -> Iterator[PosedFrame]:
     _, scale = read_camera(ingest_dir)
     poses = read_poses(ingest_dir)
     frames = pq.ParquetFile(ingest_dir / "frames.parquet")
-    for record_batch in frames.iter_batches(batch_size=batch):
+    # One thread: the merge's own threads have the cores; Arrow's pool only contends with them.
+    for record_batch in frames.iter_batches(batch_size=batch, use_threads=False):
         for row in record_batch.to_pylist():
             pose = poses.get(int(row["index"]))
             if pose is None:
