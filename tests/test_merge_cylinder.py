@@ -13,6 +13,7 @@ import open3d as o3d
 import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
+from scipy.spatial import cKDTree
 
 from cellscan.pipeline.cli import cli
 from cellscan.recordings.kinematics import look_at
@@ -348,6 +349,28 @@ def test_the_ray_rule_averages_the_rays_within_its_own_radius() -> None:
         assert error * np.sqrt(n[radius]) / PAPER_SIGMA == pytest.approx(1.0, abs=0.2)
 
 
+def test_a_surface_is_covered_out_to_where_it_is_seen() -> None:
+    # At sigma = 5 mm a 16 mm sphere about a voxel near where the seen surface ends holds half a disc:
+    # across the cut its points spread less than the noise along the normal, so its PCA gives no
+    # normal. Such voxels take the normal their flat neighbours agree on, and are on the plane.
+    frames = []
+    for frame in plane_frames(40, PAPER_SIGMA, seed=8):
+        seen_x = frame.base_T_camera[0, 3] + 0.35 * CAMERA.rays[..., 0]
+        frames.append(dataclasses.replace(frame, depth=np.where(seen_x < 0.0, frame.depth, np.float32(0.0))))
+    cloud = paper_noise(frames, min_range_m=0.2, max_range_m=0.6).finish()
+    grid = np.stack(np.meshgrid(np.arange(-0.008, -0.002, 5e-4), np.arange(-0.03, 0.03, 5e-4)), -1).reshape(
+        -1, 2
+    )
+    samples = np.column_stack([grid, np.zeros(len(grid))])
+    distance, _ = cKDTree(cloud.points).query(samples)
+    assert np.mean(distance < 0.0015) > 0.95
+    rim = (cloud.points[:, 0] > -0.008) & (np.abs(cloud.points[:, 1]) < 0.03) & (cloud.n > 10)
+    assert rim.sum() > 50
+    assert abs(float(np.mean(cloud.points[rim, 2]))) < 0.5e-3
+    assert np.mean(cloud.normals[rim, 2] > 0.98) > 0.95
+    assert cloud.counts["borrowed_normals"] > 0
+
+
 @pytest.mark.parametrize(("free_space_m", "kept"), [(0.003, False), (1.0, True)])
 def test_a_voxel_the_cameras_see_through_is_left_out(free_space_m: float, kept: bool) -> None:
     # A 40 mm patch 15 mm above the plane in the first round, gone after it: its voxels keep their
@@ -486,11 +509,11 @@ def test_cli_merge_runs_skips_and_needs_ingest(tmp_path: Path) -> None:
     assert json.loads((ws / "merge" / "manifest.json").read_text())["parameters"]["voxel_m"] == 0.003
     assert "up to date" in CliRunner().invoke(cli, ["merge", "-o", str(ws), "--voxel", "0.003"]).output
     noisy = ["merge", "-o", str(ws), "--voxel", "0.003", "--normal-radius", "0.016", "--min-points", "5"]
-    chosen = ["--neighbours", "cylinder", "--gate", "point", "--ray-radius", "0.003"]
+    chosen = ["--neighbours", "cylinder", "--gate", "point", "--ray-radius", "0.003", "--no-borrow-normals"]
     assert CliRunner().invoke(cli, [*noisy, *chosen]).exit_code == 0
     params = json.loads((ws / "merge" / "manifest.json").read_text())["parameters"]
     assert (params["normal_radius_m"], params["min_points"], params["neighbours"]) == (0.016, 5, "cylinder")
-    assert (params["gate"], params["ray_radius_m"]) == ("point", 0.003)
+    assert (params["gate"], params["ray_radius_m"], params["borrow_normals"]) == ("point", 0.003, False)
     bad = CliRunner().invoke(cli, ["merge", "-o", str(ws), "--bbox", "1,2,3"])
     assert bad.exit_code == 1 and "--bbox: expected xmin,ymin,zmin,xmax,ymax,zmax" in bad.output
     bad = CliRunner().invoke(cli, ["merge", "-o", str(ws), "--ray-radius", "-0.001"])

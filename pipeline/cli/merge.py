@@ -77,6 +77,12 @@ def settings_from(opts: dict[str, Any]) -> MergeSettings:
     help="Radius of the points giving a new voxel its normal in m, >= 3 sigma [0.006].",
 )
 @click.option(
+    "--borrow-normals/--no-borrow-normals",
+    default=None,
+    help="A new voxel whose neighbourhood is not flat takes the normal its flat neighbours agree on "
+    "(where the surface seen ends) [on].",
+)
+@click.option(
     "--min-points", type=int, help="Points in range a voxel needs in a round to be initialised [3]."
 )
 @click.option(
