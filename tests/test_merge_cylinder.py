@@ -157,16 +157,19 @@ def test_the_span_table_answers_as_the_axis_and_voxel_tables_do() -> None:
     entries = np.concatenate([axis, axis[::3]])  # keys listed more than once: lists of 1 and 2
     ids = np.empty(len(entries), np.int64)
     _, n_lists = kernels.register_keys(entries, axis_keys, axis_ids, 0, ids, 0)
-    start, _ = kernels.build_lists(ids, np.arange(len(entries)), n_lists)
+    start, voxels_of = kernels.build_lists(ids, 100 + np.arange(len(entries)), n_lists)
     voxel_keys, voxel_vals = np.full(1 << 12, kernels.EMPTY), np.full(1 << 12, kernels.EMPTY)
     kernels.insert_all(voxel_keys, voxel_vals, voxels, 0)
-    spans = kernels.span_table(axis_keys, axis_ids, start, voxel_keys)
+    spans = kernels.span_table(axis_keys, axis_ids, start, voxels_of, voxel_keys)
     known = set(voxels.tolist())
     for key in [*axis.tolist(), *voxels.tolist(), *rng.integers(1 << 42, 1 << 43, 200).tolist()]:
         span = int(kernels.span_of(spans, np.int64(key)))
         kid = int(kernels.lookup(axis_keys, axis_ids, np.int64(key)))
         lo, count = span & int(kernels.SPAN_LOW), (span >> kernels.SPAN_BITS) & int(kernels.SPAN_COUNT)
-        assert (lo, lo + count) == ((int(start[kid]), int(start[kid + 1])) if kid >= 0 else (0, 0))
+        listed = voxels_of[start[kid] : start[kid + 1]].tolist() if kid >= 0 else []
+        # A list of one voxel holds the voxel itself (SINGLE); a longer one where it starts.
+        found = [lo] * count if span & int(kernels.SINGLE) else voxels_of[lo : lo + count].tolist()
+        assert found == listed
         assert bool(span & int(kernels.KNOWN)) == (key in known)
 
 

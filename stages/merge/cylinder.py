@@ -712,7 +712,7 @@ class CylinderMerge:
         axis = (self.akeys, self.aids, self.list_start)
         if self.s.gate == "ray":  # every voxel takes its rays: the pixels only feed new voxels
             axis = (*_table(16), np.zeros(1, np.int64))
-        self.lists = AxisLists(k.span_table(*axis, self.vkeys), self.list_voxel)
+        self.lists = AxisLists(k.span_table(*axis, self.list_voxel, self.vkeys), self.list_voxel)
         if first:  # with no older voxels the whole table is the new voxels' own
             self.round_lists = _lists_of(akeys, owners)
 
@@ -785,7 +785,7 @@ def _lists_of(keys: np.ndarray, owners: np.ndarray) -> AxisLists:
     _, n_lists = k.register_keys(keys, table_keys, table_ids, 0, ids, 0)
     start, voxels = k.build_lists(ids, owners, n_lists)
     # The new voxels' pass collects no pending points: it never asks whether a key is known.
-    return AxisLists(k.span_table(table_keys, table_ids, start, _table(16)[0]), voxels)
+    return AxisLists(k.span_table(table_keys, table_ids, start, voxels, _table(16)[0]), voxels)
 
 
 def _along_normal(sums: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -53,18 +53,20 @@ def slot_of(key: np.int64, mask: int) -> np.int64:
 
 
 # Span tables: what a pixel's key needs of the axis and voxel tables, in one row of one open-addressing
-# table, (key, start | count << SPAN_BITS | KNOWN), so that a probe loads a single cache line where the
-# two tables and the list starts took four misses (a quarter of a frame's time at 1280 x 720).
+# table, (key, start | count << SPAN_BITS | flags), so that a probe loads a single cache line where the
+# two tables, the list starts and the list took five misses. A list of one voxel (most of them) holds
+# the voxel itself in place of its start (SINGLE).
 SPAN_BITS = 32
 SPAN_LOW = np.int64((1 << SPAN_BITS) - 1)
-SPAN_COUNT = np.int64((1 << 30) - 1)
+SPAN_COUNT = np.int64((1 << 29) - 1)
 KNOWN = np.int64(1 << 62)  # the key is in the voxel table: a voxel's, or claimed
+SINGLE = np.int64(1 << 61)  # the list is one voxel, whose id is in the start's place
 RECENT_BITS = 13  # accumulate_frame remembers the span rows of the last keys in 2^13 slots
 
 
 @nb.njit(cache=True, inline="always")
 def span_of(spans: np.ndarray, key: np.int64) -> np.int64:
-    """A key's span (start | count << SPAN_BITS | KNOWN), or 0 for a key not in the table."""
+    """A key's span (start or SINGLE voxel | count << SPAN_BITS | flags), or 0 for a key not in the table."""
     mask = spans.shape[0] - 1
     s = slot_of(key, mask)
     while True:
@@ -78,7 +80,11 @@ def span_of(spans: np.ndarray, key: np.int64) -> np.int64:
 
 @nb.njit(cache=True)
 def span_table(
-    axis_keys: np.ndarray, axis_ids: np.ndarray, list_start: np.ndarray, voxel_keys: np.ndarray
+    axis_keys: np.ndarray,
+    axis_ids: np.ndarray,
+    list_start: np.ndarray,
+    list_voxel: np.ndarray,
+    voxel_keys: np.ndarray,
 ) -> np.ndarray:
     """The span table of an axis table and its lists, flagging the keys of ``voxel_keys`` KNOWN."""
     filled = 0
@@ -93,7 +99,10 @@ def span_table(
     for s in range(axis_keys.shape[0]):
         if axis_keys[s] != EMPTY:
             kid = axis_ids[s]
-            span = list_start[kid] | ((list_start[kid + 1] - list_start[kid]) << SPAN_BITS)
+            count = list_start[kid + 1] - list_start[kid]
+            span = list_start[kid] | (count << SPAN_BITS)
+            if count == 1:
+                span = list_voxel[list_start[kid]] | (count << SPAN_BITS) | SINGLE
             _put_span(spans, mask, axis_keys[s], span)
     for s in range(voxel_keys.shape[0]):
         if voxel_keys[s] != EMPTY:
@@ -315,7 +324,8 @@ def accumulate_frame(
         radius: Cylinder radius r.
         half_height: Half the cylinder height, h / 2.
         spans: (S, 2) span table (``span_table``): voxel key -> where its list starts in
-            ``list_voxel`` and how long it is, and whether the key is KNOWN (in the voxel table).
+            ``list_voxel`` (or its one voxel) and how long it is, and whether the key is KNOWN (in
+            the voxel table).
         list_voxel: The voxels of each list: those whose cylinder passes through the key's voxel (the
             lists are contiguous, so a point's candidates load together).
         gate: (V, 8) each voxel's cylinder: centroid (3), normal (3), noisy flag, ray flag (one
@@ -346,6 +356,7 @@ def accumulate_frame(
     inv = 1.0 / voxel
     cam = pose[:3, 3]
     m = half_height
+    single = False
     last_key, lo, hi, known, row, c = EMPTY, np.int64(0), np.int64(0), True, EMPTY, np.int64(0)
     # The answers for the keys seen lately: a voxel's pixels come back row after row of the image,
     # and this small table stays in cache where the span table misses.
@@ -402,10 +413,11 @@ def accumulate_frame(
                 span, row = recent_span[c], recent_row[c]
                 lo = span & SPAN_LOW
                 hi = lo + ((span >> SPAN_BITS) & SPAN_COUNT)
+                single = (span & SINGLE) != 0
                 known = not collect_pending or (span & KNOWN) != 0
             hit = False
             for e in range(lo, hi):
-                j = list_voxel[e]
+                j = lo if single else list_voxel[e]
                 if j < first_voxel or (skip_ray_voxels and gate[j, RAY_COLUMN] != 0.0):
                     continue
                 if view[j] == 0:
