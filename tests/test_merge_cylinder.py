@@ -352,26 +352,27 @@ def test_the_ray_rule_averages_the_rays_within_its_own_radius() -> None:
         assert error * np.sqrt(n[radius]) / PAPER_SIGMA == pytest.approx(1.0, abs=0.2)
 
 
-def test_a_surface_is_covered_out_to_where_it_is_seen() -> None:
+@pytest.mark.parametrize("borrow", [True, False])
+def test_with_borrowed_normals_a_surface_is_covered_out_to_where_it_is_seen(borrow: bool) -> None:
     # At sigma = 5 mm a 16 mm sphere about a voxel near where the seen surface ends holds half a disc:
     # across the cut its points spread less than the noise along the normal, so its PCA gives no
-    # normal. Such voxels take the normal their flat neighbours agree on, and are on the plane.
+    # normal. With borrow_normals such voxels take the normal their flat neighbours agree on, and are
+    # on the plane; without, the strip along the border stays empty.
     frames = []
     for frame in plane_frames(40, PAPER_SIGMA, seed=8):
         seen_x = frame.base_T_camera[0, 3] + 0.35 * CAMERA.rays[..., 0]
         frames.append(dataclasses.replace(frame, depth=np.where(seen_x < 0.0, frame.depth, np.float32(0.0))))
-    cloud = paper_noise(frames, min_range_m=0.2, max_range_m=0.6).finish()
-    grid = np.stack(np.meshgrid(np.arange(-0.008, -0.002, 5e-4), np.arange(-0.03, 0.03, 5e-4)), -1).reshape(
-        -1, 2
-    )
-    samples = np.column_stack([grid, np.zeros(len(grid))])
-    distance, _ = cKDTree(cloud.points).query(samples)
-    assert np.mean(distance < 0.0015) > 0.95
-    rim = (cloud.points[:, 0] > -0.008) & (np.abs(cloud.points[:, 1]) < 0.03) & (cloud.n > 10)
-    assert rim.sum() > 50
-    assert abs(float(np.mean(cloud.points[rim, 2]))) < 0.5e-3
-    assert np.mean(cloud.normals[rim, 2] > 0.98) > 0.95
-    assert cloud.counts["borrowed_normals"] > 0
+    cloud = paper_noise(frames, min_range_m=0.2, max_range_m=0.6, borrow_normals=borrow).finish()
+    strip = np.meshgrid(np.arange(-0.008, -0.002, 5e-4), np.arange(-0.03, 0.03, 5e-4))
+    samples = np.column_stack([strip[0].ravel(), strip[1].ravel(), np.zeros(strip[0].size)])
+    covered = float(np.mean(cKDTree(cloud.points).query(samples)[0] < 0.0015))
+    assert covered > 0.95 if borrow else covered < 0.3
+    assert cloud.counts.get("borrowed_normals", 0) > 0 if borrow else "borrowed_normals" not in cloud.counts
+    if borrow:
+        rim = (cloud.points[:, 0] > -0.008) & (np.abs(cloud.points[:, 1]) < 0.03) & (cloud.n > 10)
+        assert rim.sum() > 50
+        assert abs(float(np.mean(cloud.points[rim, 2]))) < 0.5e-3
+        assert np.mean(cloud.normals[rim, 2] > 0.98) > 0.95
 
 
 @pytest.mark.parametrize(("free_space_m", "kept"), [(0.003, False), (1.0, True)])
@@ -512,11 +513,11 @@ def test_cli_merge_runs_skips_and_needs_ingest(tmp_path: Path) -> None:
     assert json.loads((ws / "merge" / "manifest.json").read_text())["parameters"]["voxel_m"] == 0.003
     assert "up to date" in CliRunner().invoke(cli, ["merge", "-o", str(ws), "--voxel", "0.003"]).output
     noisy = ["merge", "-o", str(ws), "--voxel", "0.003", "--normal-radius", "0.016", "--min-points", "5"]
-    chosen = ["--neighbours", "cylinder", "--gate", "point", "--ray-radius", "0.003", "--no-borrow-normals"]
+    chosen = ["--neighbours", "cylinder", "--gate", "point", "--ray-radius", "0.003", "--borrow-normals"]
     assert CliRunner().invoke(cli, [*noisy, *chosen]).exit_code == 0
     params = json.loads((ws / "merge" / "manifest.json").read_text())["parameters"]
     assert (params["normal_radius_m"], params["min_points"], params["neighbours"]) == (0.016, 5, "cylinder")
-    assert (params["gate"], params["ray_radius_m"], params["borrow_normals"]) == ("point", 0.003, False)
+    assert (params["gate"], params["ray_radius_m"], params["borrow_normals"]) == ("point", 0.003, True)
     bad = CliRunner().invoke(cli, ["merge", "-o", str(ws), "--bbox", "1,2,3"])
     assert bad.exit_code == 1 and "--bbox: expected xmin,ymin,zmin,xmax,ymax,zmax" in bad.output
     bad = CliRunner().invoke(cli, ["merge", "-o", str(ws), "--ray-radius", "-0.001"])

@@ -80,7 +80,7 @@ def settings_from(opts: dict[str, Any]) -> MergeSettings:
     "--borrow-normals/--no-borrow-normals",
     default=None,
     help="A new voxel whose neighbourhood is not flat takes the normal its flat neighbours agree on "
-    "(where the surface seen ends) [on].",
+    "(where the surface seen ends): more coverage at high noise, less accurate points there [off].",
 )
 @click.option(
     "--min-points", type=int, help="Points in range a voxel needs in a round to be initialised [3]."

@@ -16,11 +16,11 @@ of frames (5 s) make up the live buffer:
   initialised: normal = the eigenvector of the smallest eigenvalue of the covariance of the points
   within ``normal_radius_m`` of the voxel (a sphere of cells a quarter of the radius a side; the paper
   says the greatest eigenvalue; for a surface the normal is the direction of least spread; the radius
-  must dwarf the depth noise), oriented towards the cameras (where that neighbourhood is not flat
-  enough for a normal, at the border of the surface seen, the normal its flat neighbours agree on:
-  ``borrow_normals``); centroid = the mean of their points moved
-  onto the plane fitted to that neighbourhood; N_i = the voxels along the axis within +-h/2 (or with
-  ``neighbours="cylinder"`` every voxel the cylinder passes through), kept constant. Candidates on
+  must dwarf the depth noise), oriented towards the cameras (with ``borrow_normals``, where that
+  neighbourhood is not flat enough for a normal, the normal its flat neighbours agree on);
+  centroid = the mean of their points moved onto the plane fitted to that neighbourhood; N_i = the
+  voxels along the axis within +-h/2 (or with ``neighbours="cylinder"`` every voxel the cylinder
+  passes through), kept constant. Candidates on
   the axis of an existing voxel are claimed by it, and new voxels stacked on the axis of a stronger
   one are suppressed (depth noise spreads a surface over several voxel layers), so each surface
   patch is represented once. The round's frames are then run again through the rule
@@ -114,8 +114,9 @@ class CylinderSettings:
             it must be well above the depth noise (about 3 sigma), or the noise decides the normal.
         borrow_normals: A new voxel whose neighbourhood is not flat enough for a normal (where the
             surface seen ends: the range limits, a face seen at grazing angles) takes the normal its
-            flat neighbours agree on (``_borrow_normals``); off, it is not initialised. At sigma =
-            5 mm this covers 3-6 % more of the observable surface, at D415 noise it changes nothing.
+            flat neighbours agree on (``_borrow_normals``); off (the default), it is not initialised.
+            At sigma = 5 mm this covers 3-6 % more of the observable surface, with points less
+            accurate than the rest and less honest about it; at D415 noise it changes nothing.
         camera_sigma_m: Camera depth sigma for the uncertainty model; None uses each voxel's spread.
         omega_m: Calibration and robot error added to the uncertainty (paper: 0.7 mm).
         min_observations: Voxels with fewer accepted points are left out of the cloud.
@@ -150,7 +151,7 @@ class CylinderSettings:
     buffer_s: float = 5.0
     min_points: int = 3
     normal_radius_m: float = 0.006
-    borrow_normals: bool = True
+    borrow_normals: bool = False
     camera_sigma_m: float | None = None
     omega_m: float = 0.0007
     min_observations: int = 1

@@ -32,13 +32,13 @@ import numpy as np
 
 BENCH_DIR = Path(__file__).resolve().parents[2] / "bench" / "work"
 # cylinder: the default (gate="hybrid"); cylinder_point: gate="point", the paper's rule for every voxel;
-# cylinder_full: neighbours="cylinder" (N_i = every voxel the cylinder reaches); cylinder_no_borrow:
-# borrow_normals=False (a voxel whose neighbourhood is not flat is not initialised, as before).
+# cylinder_full: neighbours="cylinder" (N_i = every voxel the cylinder reaches); cylinder_borrow:
+# borrow_normals=True (a voxel whose neighbourhood is not flat takes its flat neighbours' normal).
 METHODS = (
     "cylinder",
     "cylinder_point",
     "cylinder_full",
-    "cylinder_no_borrow",
+    "cylinder_borrow",
     "tsdf",
     "tsdf_range",
     "append",
@@ -48,7 +48,7 @@ CYLINDER_VARIANTS = {
     "cylinder": {},
     "cylinder_point": {"gate": "point"},
     "cylinder_full": {"neighbours": "cylinder"},
-    "cylinder_no_borrow": {"borrow_normals": False},
+    "cylinder_borrow": {"borrow_normals": True},
 }
 ACCURACY_SCENES = ("part_a", "part_b", "part_c", "part_d", "plate")
 
