@@ -605,19 +605,9 @@ class CylinderMerge:
         length = np.linalg.norm(mean, axis=1)
         agree = length >= np.cos(BORROW_SPREAD)
         lonely, mean = lonely[agree], mean[agree] / length[agree, None]
-        n = hood[lonely, 0]
-        centred = hood[lonely, 1:4] / n[:, None]
-        upper = hood[lonely, 4:10] / n[:, None]
         # The neighbourhood's variance along the borrowed normal: the noise the new voxel starts with.
-        a, b, c = mean[:, 0], mean[:, 1], mean[:, 2]
-        second = (
-            upper[:, 0] * a * a
-            + upper[:, 3] * b * b
-            + upper[:, 5] * c * c
-            + 2 * (upper[:, 1] * a * b + upper[:, 2] * a * c + upper[:, 4] * b * c)
-        )
-        normal[lonely], flat[lonely] = mean, True
-        least[lonely] = np.maximum(second - np.einsum("ij,ij->i", centred, mean) ** 2, 0.0)
+        variance = np.einsum("ij,ijk,ik->i", mean, _covariances(hood[lonely]), mean)
+        normal[lonely], flat[lonely], least[lonely] = mean, True, np.maximum(variance, 0.0)
         self.counts["borrowed_normals"] = self.counts.get("borrowed_normals", 0) + len(lonely)
 
     def _recentre(
@@ -800,8 +790,8 @@ def _corners(keys: np.ndarray) -> np.ndarray:
     return np.column_stack([((keys >> shift) & k.MASK) - k.BIAS for shift in (0, 21, 42)]).astype(np.float64)
 
 
-def _normals(hood: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Normals from neighbourhood sums (to the cameras), the variance along them, which are defined."""
+def _covariances(hood: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) covariances of the points of neighbourhood sums."""
     n = hood[:, 0]
     mean = hood[:, 1:4] / n[:, None]
     upper = hood[:, 4:10] / n[:, None]
@@ -809,7 +799,12 @@ def _normals(hood: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     index = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
     for col, (a, b) in enumerate(index):
         cov[:, a, b] = cov[:, b, a] = upper[:, col] - mean[:, a] * mean[:, b]
-    values, vectors = np.linalg.eigh(cov)
+    return cov
+
+
+def _normals(hood: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Normals from neighbourhood sums (to the cameras), the variance along them, which are defined."""
+    values, vectors = np.linalg.eigh(_covariances(hood))
     normal = vectors[:, :, 0]  # eigh sorts ascending: the direction of least spread
     flip = np.einsum("ij,ij->i", normal, hood[:, 10:13]) < 0
     normal[flip] *= -1.0
