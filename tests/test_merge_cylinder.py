@@ -173,6 +173,24 @@ def test_the_span_table_answers_as_the_axis_and_voxel_tables_do() -> None:
         assert bool(span & int(kernels.KNOWN)) == (key in known)
 
 
+@pytest.mark.parametrize(("width", "height"), [(848, 480), (1280, 720)])
+def test_a_pending_table_takes_as_many_keys_as_it_has_rows(width: int, height: int) -> None:
+    # The probes wrap with size - 1 as a mask: a table whose size is no power of two reaches only
+    # some of its slots, and one sized 4 x 231,424 (1280x720's first growth) only 65,536 of them.
+    merge = CylinderMerge(d415_intrinsics(width, height))
+    pend = merge.pending[0]
+    rows = len(pend.stats)
+    assert len(pend.keys) & (len(pend.keys) - 1) == 0 and len(pend.keys) >= 2 * rows
+    keys = kernels.pack(0, 0, 0) + np.arange(rows, dtype=np.int64) * 7  # distinct keys
+    kernels.insert_all(pend.keys, pend.vals, keys, 0)
+    assert np.count_nonzero(pend.keys != kernels.EMPTY) == rows
+    pend.used = rows
+    pend.grow_if_needed(merge._pending_headroom())
+    grown_keys, _ = pend.rows()
+    assert len(pend.keys) & (len(pend.keys) - 1) == 0 and len(pend.keys) >= 2 * len(pend.stats)
+    np.testing.assert_array_equal(grown_keys, keys)
+
+
 def test_a_voxel_at_a_crease_stays_on_the_surfaces() -> None:
     box = o3d.geometry.TriangleMesh.create_box(0.2, 0.2, 0.1)
     box.translate((-0.1, -0.1, -0.1))  # top face z = 0, its edge at x = 0.1 under the camera's view

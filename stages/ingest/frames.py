@@ -107,8 +107,12 @@ class FrameWriter:
 
 
 def read_depth(row: dict[str, object]) -> np.ndarray:
-    """Decode one ``frames.parquet`` row's depth back to its (height, width) array."""
+    """Decode one ``frames.parquet`` row's depth back to its (height, width) array.
+
+    ``row["depth"]`` is the column's bytes, or an Arrow buffer of them (a view, no copy: the array
+    then keeps the record batch it came from alive).
+    """
     dtype = np.dtype("<u2") if row["dtype"] == "uint16" else np.dtype("<f4")
     data = row["depth"]
-    assert isinstance(data, bytes)
+    assert isinstance(data, bytes | pa.Buffer)
     return np.frombuffer(data, dtype=dtype).reshape(int(str(row["height"])), int(str(row["width"])))

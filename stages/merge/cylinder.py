@@ -212,13 +212,15 @@ class VoxelCloud:
 
 
 def _table(capacity: int) -> tuple[np.ndarray, np.ndarray]:
-    return np.full(capacity, k.EMPTY, np.int64), np.full(capacity, k.EMPTY, np.int64)
+    """An empty hash table of at least ``capacity`` slots: a power of two, as the probes mask with it."""
+    size = 1 << max(capacity - 1, 1).bit_length()
+    return np.full(size, k.EMPTY, np.int64), np.full(size, k.EMPTY, np.int64)
 
 
 def _rehashed(keys: np.ndarray, vals: np.ndarray, capacity: int) -> tuple[np.ndarray, np.ndarray]:
     """The same key -> value pairs in a table of at least ``capacity`` slots."""
     filled = keys != k.EMPTY
-    new_keys, new_vals = _table(1 << int(np.ceil(np.log2(capacity))))
+    new_keys, new_vals = _table(capacity)
     k.insert_pairs(new_keys, new_vals, keys[filled], vals[filled])
     return new_keys, new_vals
 
@@ -233,7 +235,8 @@ class _Pending:
     """One thread's pending table: sums of the points of voxels not yet initialised."""
 
     def __init__(self, rows: int) -> None:
-        self.keys, self.vals = _table(4 * rows)
+        # Half full at most: the kernel stops adding rows there, which is also when they run out.
+        self.keys, self.vals = _table(2 * rows)
         self.stats = np.zeros((rows, STAT_COLUMNS))
         self.used = 0
 
@@ -242,7 +245,7 @@ class _Pending:
             return
         rows = max(2 * len(self.stats), self.used + headroom)
         keys, stats = self.rows()
-        self.keys, self.vals = _table(4 * rows)
+        self.keys, self.vals = _table(2 * rows)
         self.stats = np.zeros((rows, STAT_COLUMNS))
         k.insert_all(self.keys, self.vals, keys, 0)
         self.stats[: len(keys)] = stats
@@ -306,7 +309,8 @@ class CylinderMerge:
         self.sums = np.zeros((0, ACC_COLUMNS))
         self.threads = max(1, settings.threads)
         self.acc = [np.zeros((0, ACC_COLUMNS)) for _ in range(self.threads)]
-        self.pending = [_Pending(1 << 16) for _ in range(self.threads)]
+        # Sized for two frames' worth of new keys at once: growing it in the first round rehashed it twice.
+        self.pending = [_Pending(2 * self._pending_headroom()) for _ in range(self.threads)]
         self.buffer: list[PosedFrame] = []
         self.round_start: int | None = None
         self.counts = {"frames": 0, "rounds": 0, "points_in_range": 0, "points_used": 0, "suppressed": 0}
@@ -370,7 +374,7 @@ class CylinderMerge:
         limits: np.ndarray | None = None,
     ) -> None:
         for pend in self.pending:
-            pend.grow_if_needed(self.camera.width * self.camera.height // 4 + 1024)
+            pend.grow_if_needed(self._pending_headroom())
 
         def run(frame: PosedFrame, slot: int) -> tuple[int, int, int]:
             return self._run(frame, slot, first_voxel, collect, lists, limits)
@@ -381,6 +385,10 @@ class CylinderMerge:
                 self.counts["points_in_range"] += in_range
                 self.pending[slot].used = pend_used
             self.counts["points_used"] += used
+
+    def _pending_headroom(self) -> int:
+        """Rows a pending table keeps free before a frame: the most new keys a frame is taken to add."""
+        return self.camera.width * self.camera.height // 4 + 1024
 
     def _map_slots(self, frames: list[PosedFrame], run: Callable[[PosedFrame, int], T]) -> list[T]:
         """run(frame, slot) for each frame, a thread and an accumulator slot each, results in order."""
@@ -714,6 +722,9 @@ class CylinderMerge:
             size = max(end, 2 * len(self.entry_list))
             self.entry_list, self.entry_voxel = _grown(self.entry_list, size), _grown(self.entry_voxel, size)
         ids = self.entry_list[self.n_links : end]
+        # Room for every key at once: doubling as it filled rehashed the table three times a round.
+        if 2 * (self.n_lists + len(keys)) > len(self.akeys):
+            self.akeys, self.aids = _rehashed(self.akeys, self.aids, 2 * (self.n_lists + len(keys)))
         done = 0
         while True:
             done, self.n_lists = k.register_keys(keys, self.akeys, self.aids, self.n_lists, ids, done)
@@ -771,7 +782,7 @@ class CylinderMerge:
 
 def _lists_of(keys: np.ndarray, owners: np.ndarray) -> AxisLists:
     """An axis table of (key, voxel) entries alone."""
-    table_keys, table_ids = _table(1 << int(np.ceil(np.log2(max(4 * len(keys), 16)))))
+    table_keys, table_ids = _table(max(4 * len(keys), 16))
     ids = np.empty(len(keys), np.int64)
     _, n_lists = k.register_keys(keys, table_keys, table_ids, 0, ids, 0)
     start, voxels = k.build_lists(ids, owners, n_lists)

@@ -86,8 +86,12 @@ def ingest_frames(ingest_dir: Path, batch: int = 16) -> Iterator[PosedFrame]:
     frames = pq.ParquetFile(ingest_dir / "frames.parquet")
     # One thread: the merge's own threads have the cores; Arrow's pool only contends with them.
     for record_batch in frames.iter_batches(batch_size=batch, use_threads=False):
-        for row in record_batch.to_pylist():
+        depth = record_batch.column("depth")
+        # The depth as views of the batch's buffer: copying it into bytes (to_pylist) held the GIL
+        # while the merge's threads waited for it between frames.
+        for i, row in enumerate(record_batch.drop_columns(["depth"]).to_pylist()):
             pose = poses.get(int(row["index"]))
             if pose is None:
                 continue
+            row["depth"] = depth[i].as_buffer()
             yield PosedFrame(int(row["index"]), int(row["stamp_ns"]), read_depth(row), scale, pose)
