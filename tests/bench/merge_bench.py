@@ -171,7 +171,6 @@ def honesty(cloud: Any, mesh: Any) -> dict[str, Any]:
 
 
 CHILD = """
-import cellscan.pipeline  # first, as the cellscan CLI: it picks Arrow's allocator before Arrow loads
 import sys, time, numpy as np, dataclasses
 from pathlib import Path
 from cellscan.stages.merge import MergeSettings, CylinderSettings, merge_frames, baselines
