@@ -722,15 +722,11 @@ class CylinderMerge:
             size = max(end, 2 * len(self.entry_list))
             self.entry_list, self.entry_voxel = _grown(self.entry_list, size), _grown(self.entry_voxel, size)
         ids = self.entry_list[self.n_links : end]
-        # Room for every key at once: doubling as it filled rehashed the table three times a round.
+        # Room for every key at once (so register_keys never stops half way): doubling as it filled
+        # rehashed the table three times a round.
         if 2 * (self.n_lists + len(keys)) > len(self.akeys):
             self.akeys, self.aids = _rehashed(self.akeys, self.aids, 2 * (self.n_lists + len(keys)))
-        done = 0
-        while True:
-            done, self.n_lists = k.register_keys(keys, self.akeys, self.aids, self.n_lists, ids, done)
-            if done == len(keys):
-                break
-            self.akeys, self.aids = _rehashed(self.akeys, self.aids, 2 * len(self.akeys))
+        _, self.n_lists = k.register_keys(keys, self.akeys, self.aids, self.n_lists, ids, 0)
         self.entry_voxel[self.n_links : end] = owners
         self.n_links = end
         self.list_start, self.list_voxel = k.build_lists(

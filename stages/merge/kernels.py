@@ -100,9 +100,10 @@ def span_table(
         if axis_keys[s] != EMPTY:
             kid = axis_ids[s]
             count = list_start[kid + 1] - list_start[kid]
-            span = list_start[kid] | (count << SPAN_BITS)
             if count == 1:
                 span = list_voxel[list_start[kid]] | (count << SPAN_BITS) | SINGLE
+            else:
+                span = list_start[kid] | (count << SPAN_BITS)
             _put_span(spans, mask, axis_keys[s], span)
     for s in range(voxel_keys.shape[0]):
         if voxel_keys[s] != EMPTY:

@@ -87,8 +87,8 @@ def ingest_frames(ingest_dir: Path, batch: int = 16) -> Iterator[PosedFrame]:
     # One thread: the merge's own threads have the cores; Arrow's pool only contends with them.
     for record_batch in frames.iter_batches(batch_size=batch, use_threads=False):
         depth = record_batch.column("depth")
-        # The depth as views of the batch's buffer: copying it into bytes (to_pylist) held the GIL
-        # while the merge's threads waited for it between frames.
+        # The depth as views of the batch's buffer, not bytes copied out of it (to_pylist): one copy
+        # of each frame less; a frame's array keeps its batch alive.
         for i, row in enumerate(record_batch.drop_columns(["depth"]).to_pylist()):
             pose = poses.get(int(row["index"]))
             if pose is None:
