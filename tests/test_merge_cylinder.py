@@ -160,7 +160,11 @@ def test_the_span_table_answers_as_the_axis_and_voxel_tables_do() -> None:
     start, voxels_of = kernels.build_lists(ids, 100 + np.arange(len(entries)), n_lists)
     voxel_keys, voxel_vals = np.full(1 << 12, kernels.EMPTY), np.full(1 << 12, kernels.EMPTY)
     kernels.insert_all(voxel_keys, voxel_vals, voxels, 0)
-    spans = kernels.span_table(axis_keys, axis_ids, start, voxels_of, voxel_keys)
+    fresh = kernels.span_table(axis_keys, axis_ids, start, voxels_of, voxel_keys, np.zeros((0, 2), np.int64))
+    stale = np.ones_like(fresh)  # the last round's table, of the size needed: filled again
+    spans = kernels.span_table(axis_keys, axis_ids, start, voxels_of, voxel_keys, stale)
+    assert np.shares_memory(spans, stale)
+    np.testing.assert_array_equal(spans, fresh)
     known = set(voxels.tolist())
     for key in [*axis.tolist(), *voxels.tolist(), *rng.integers(1 << 42, 1 << 43, 200).tolist()]:
         span = int(kernels.span_of(spans, np.int64(key)))
@@ -185,10 +189,45 @@ def test_a_pending_table_takes_as_many_keys_as_it_has_rows(width: int, height: i
     kernels.insert_all(pend.keys, pend.vals, keys, 0)
     assert np.count_nonzero(pend.keys != kernels.EMPTY) == rows
     pend.used = rows
-    pend.grow_if_needed(merge._pending_headroom())
+    pend.grow()
     grown_keys, _ = pend.rows()
+    assert len(pend.stats) == 2 * rows
     assert len(pend.keys) & (len(pend.keys) - 1) == 0 and len(pend.keys) >= 2 * len(pend.stats)
     np.testing.assert_array_equal(grown_keys, keys)
+
+
+def test_a_full_pending_table_grows_and_the_merge_goes_on(monkeypatch: pytest.MonkeyPatch) -> None:
+    frames = plane_frames(12, 0.001)
+    roomy = CylinderMerge(CAMERA, CylinderSettings(buffer_s=0.2))
+    roomy.add_many(frames)
+    monkeypatch.setattr(CylinderMerge, "_pending_rows", lambda self: 64)
+    tight = CylinderMerge(CAMERA, CylinderSettings(buffer_s=0.2))
+    assert len(tight.pending[0].stats) == 64
+    tight.add_many(frames)
+    assert len(tight.pending[0].stats) >= 4096  # grown, over and over, in the middle of frames
+    a, b = roomy.finish(), tight.finish()
+    assert a.counts == b.counts
+    np.testing.assert_array_equal(a.keys, b.keys)
+    np.testing.assert_array_equal(a.points, b.points)
+    np.testing.assert_array_equal(a.sigma, b.sigma)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_frames_taken_together_give_the_cloud_of_frames_taken_one_by_one(threads: int) -> None:
+    frames = plane_frames(30, 0.002)
+    alone = run(frames, buffer_s=0.3, threads=threads).finish()
+    merger = CylinderMerge(CAMERA, CylinderSettings(buffer_s=0.3, threads=threads))
+    assert merger.batch == 8 * threads
+    merger.add_many(frames[:5])  # fewer than a batch
+    merger.add_many(frames[5:])  # more than a batch, across two round ends (a round: 10 frames here)
+    together = merger.finish()
+    assert together.counts == alone.counts
+    assert together.counts["rounds"] == 3
+    np.testing.assert_array_equal(together.keys, alone.keys)
+    np.testing.assert_array_equal(together.n, alone.n)
+    # Only the order of the sums differs: the bands of a call's frames are taken in turn.
+    np.testing.assert_allclose(together.points, alone.points, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(together.sigma, alone.sigma, rtol=1e-9)
 
 
 def test_a_voxel_at_a_crease_stays_on_the_surfaces() -> None:

@@ -83,6 +83,9 @@ Neighbours = Literal["axis", "cylinder"]
 Gate = Literal["point", "ray", "hybrid"]
 T = TypeVar("T")
 GATE_COLUMNS = 8  # centroid, normal, noisy and ray flags: a voxel's gate in one 64-byte row
+# Frames a thread takes in one kernel call: the voxel, span and pending rows that a band of one
+# frame's pixels loads from memory serve the same band of the others (kernels.accumulate_frames).
+FRAMES_PER_CALL = 8  # 1280x720, 2 threads: 26.3 fps with 4, 28.5 with 8, 26.4 with 16 (interleaved)
 # Cells of the neighbourhood table per normal radius: fine enough that the cells whose centres are
 # within the radius make a fair sphere.
 HOOD_CELLS_PER_RADIUS = 4
@@ -226,7 +229,9 @@ def _rehashed(keys: np.ndarray, vals: np.ndarray, capacity: int) -> tuple[np.nda
 
 
 def _grown(array: np.ndarray, rows: int, fill: float | bool | np.integer[Any] = 0) -> np.ndarray:
-    out = np.full((rows, *array.shape[1:]), fill, dtype=array.dtype)
+    shape = (rows, *array.shape[1:])
+    # Zeros need no writing: the rows past the copy take no memory until they are used.
+    out = np.zeros(shape, array.dtype) if fill == 0 else np.full(shape, fill, array.dtype)
     out[: len(array)] = array
     return out
 
@@ -235,20 +240,17 @@ class _Pending:
     """One thread's pending table: sums of the points of voxels not yet initialised."""
 
     def __init__(self, rows: int) -> None:
-        # Half full at most: the kernel stops adding rows there, which is also when they run out.
+        # Half full at most: the kernel stops for more there, which is also when the rows run out.
         self.keys, self.vals = _table(2 * rows)
         self.stats = np.zeros((rows, STAT_COLUMNS))
         self.used = 0
 
-    def grow_if_needed(self, headroom: int) -> None:
-        if self.used + headroom <= len(self.stats):
-            return
-        rows = max(2 * len(self.stats), self.used + headroom)
-        keys, stats = self.rows()
-        self.keys, self.vals = _table(2 * rows)
-        self.stats = np.zeros((rows, STAT_COLUMNS))
+    def grow(self) -> None:
+        """Twice the rows (and slots), the same rows in them."""
+        keys, _ = self.rows()  # in row order: row i goes back to row i
+        self.keys, self.vals = _table(4 * len(self.stats))
+        self.stats = _grown(self.stats, 2 * len(self.stats))
         k.insert_all(self.keys, self.vals, keys, 0)
-        self.stats[: len(keys)] = stats
 
     def rows(self) -> tuple[np.ndarray, np.ndarray]:
         """(keys, stats) of the used rows, in row order."""
@@ -309,8 +311,10 @@ class CylinderMerge:
         self.sums = np.zeros((0, ACC_COLUMNS))
         self.threads = max(1, settings.threads)
         self.acc = [np.zeros((0, ACC_COLUMNS)) for _ in range(self.threads)]
-        # Sized for two frames' worth of new keys at once: growing it in the first round rehashed it twice.
-        self.pending = [_Pending(2 * self._pending_headroom()) for _ in range(self.threads)]
+        # Sized for the first round at 1280x720 (about 100,000 keys a thread): it seldom grows.
+        self.pending = [_Pending(self._pending_rows()) for _ in range(self.threads)]
+        # Each thread's frames side by side for the kernel, reused call after call (fresh memory is slow).
+        self.stacks = [np.zeros((0, 0, 0), np.uint16) for _ in range(self.threads)]
         self.buffer: list[PosedFrame] = []
         self.round_start: int | None = None
         self.counts = {"frames": 0, "rounds": 0, "points_in_range": 0, "points_used": 0, "suppressed": 0}
@@ -328,26 +332,33 @@ class CylinderMerge:
 
     # --- streaming ----------------------------------------------------------------------------
 
+    @property
+    def batch(self) -> int:
+        """Frames ``add_many`` processes at once: FRAMES_PER_CALL for each thread."""
+        return self.threads * FRAMES_PER_CALL
+
     def add_many(self, frames: list[PosedFrame]) -> None:
-        """Add up to ``threads`` frames at once (processed in parallel)."""
-        for start in range(0, len(frames), self.threads):
-            batch = frames[start : start + self.threads]
-            if (
-                self.round_start is not None
-                and batch[-1].stamp_ns - self.round_start >= self.s.buffer_s * 1e9
-            ):
-                for frame in batch:
-                    self.add(frame)
+        """Add frames in stamp order, ``batch`` at a time; closes a round where a frame starts a new one."""
+        while frames:
+            take = self._in_round(frames)
+            if not take:
+                self.end_round()
                 continue
+            batch, frames = frames[: min(take, self.batch)], frames[min(take, self.batch) :]
             self._pass(batch, first_voxel=0, collect=True)
             self._buffer(batch)
 
     def add(self, frame: PosedFrame) -> None:
-        """Add one frame; closes the round first when the frame starts a new one."""
-        if self.round_start is not None and frame.stamp_ns - self.round_start >= self.s.buffer_s * 1e9:
-            self.end_round()
-        self._pass([frame], first_voxel=0, collect=True)
-        self._buffer([frame])
+        """Add one frame (``add_many`` takes several at once, which is faster)."""
+        self.add_many([frame])
+
+    def _in_round(self, frames: list[PosedFrame]) -> int:
+        """How many of the frames, from the first, belong to the round in the buffer."""
+        start = frames[0].stamp_ns if self.round_start is None else self.round_start
+        count = 0
+        while count < len(frames) and frames[count].stamp_ns - start < self.s.buffer_s * 1e9:
+            count += 1
+        return count
 
     def _buffer(self, frames: list[PosedFrame]) -> None:
         if self.round_start is None:
@@ -373,49 +384,106 @@ class CylinderMerge:
         lists: AxisLists | None = None,
         limits: np.ndarray | None = None,
     ) -> None:
-        for pend in self.pending:
-            pend.grow_if_needed(self._pending_headroom())
+        def run(chunk: list[PosedFrame], slot: int) -> tuple[int, int]:
+            return self._run(chunk, slot, first_voxel, collect, lists, limits)
 
-        def run(frame: PosedFrame, slot: int) -> tuple[int, int, int]:
-            return self._run(frame, slot, first_voxel, collect, lists, limits)
+        for wave in self._waves(frames):
+            for in_range, used in self._map_slots(wave, run):
+                if collect:
+                    self.counts["points_in_range"] += in_range
+                self.counts["points_used"] += used
 
-        results = self._map_slots(frames, run)
-        for slot, (in_range, used, pend_used) in enumerate(results):
-            if collect:
-                self.counts["points_in_range"] += in_range
-                self.pending[slot].used = pend_used
-            self.counts["points_used"] += used
+    def _pending_rows(self) -> int:
+        """A pending table's rows to start with: half a frame's pixels.
 
-    def _pending_headroom(self) -> int:
-        """Rows a pending table keeps free before a frame: the most new keys a frame is taken to add."""
-        return self.camera.width * self.camera.height // 4 + 1024
+        When they run out the kernel stops and the table doubles (``_cylinder_rule``). Rows never
+        written cost no memory: ``np.zeros`` leaves their pages untouched.
+        """
+        return self.camera.width * self.camera.height // 2 + 2048
 
-    def _map_slots(self, frames: list[PosedFrame], run: Callable[[PosedFrame, int], T]) -> list[T]:
-        """run(frame, slot) for each frame, a thread and an accumulator slot each, results in order."""
-        jobs = list(enumerate(frames))
+    def _waves(self, frames: list[PosedFrame]) -> list[list[list[PosedFrame]]]:
+        """The frames as waves of at most ``threads`` chunks, a chunk being one kernel call's frames.
+
+        A chunk is consecutive frames of one depth type and scale, at most FRAMES_PER_CALL, the
+        frames shared evenly between the threads.
+        """
+        size = min(FRAMES_PER_CALL, -(-len(frames) // self.threads))
+        chunks: list[list[PosedFrame]] = []
+        for frame in frames:
+            last = chunks[-1] if chunks else None
+            if last is not None and len(last) < size and _stackable(last[0], frame):
+                last.append(frame)
+            else:
+                chunks.append([frame])
+        return [chunks[i : i + self.threads] for i in range(0, len(chunks), self.threads)]
+
+    def _map_slots(self, jobs: list[Any], run: Callable[[Any, int], T]) -> list[T]:
+        """run(job, slot) for each of at most ``threads`` jobs, a thread and a slot each, in order."""
         if self.pool is not None and len(jobs) > 1:
-            return list(self.pool.map(lambda job: run(job[1], job[0]), jobs))
-        return [run(frame, slot) for slot, frame in jobs]
+            return list(self.pool.map(run, jobs, range(len(jobs))))
+        return [run(job, slot) for slot, job in enumerate(jobs)]
+
+    def _stacked(self, chunk: list[PosedFrame], slot: int) -> np.ndarray:
+        """The chunk's depths as one (F, H, W) array, in the slot's reused buffer."""
+        first = chunk[0].depth
+        stack = self.stacks[slot]
+        if stack.dtype != first.dtype or stack.shape[1:] != first.shape or len(stack) < len(chunk):
+            stack = self.stacks[slot] = np.empty((FRAMES_PER_CALL, *first.shape), first.dtype)
+        for i, frame in enumerate(chunk):
+            stack[i] = frame.depth
+        return stack[: len(chunk)]
 
     def _run(
         self,
-        frame: PosedFrame,
+        chunk: list[PosedFrame],
         slot: int,
         first_voxel: int,
         collect: bool,
         lists: AxisLists | None,
         limits: np.ndarray | None,
-    ) -> tuple[int, int, int]:
-        pend = self.pending[slot]
-        image = (frame.depth, frame.scale, self.rays, np.ascontiguousarray(frame.base_T_camera, np.float64))
-        if lists is None:
-            lists = self.lists
+    ) -> tuple[int, int]:
+        poses = np.stack([np.asarray(frame.base_T_camera, np.float64) for frame in chunk])
         voxels = (self.gate, self.active[: self.n_voxels], first_voxel, self.acc[slot])
-        in_range, used, pend_used = 0, 0, pend.used
+        in_range, used = 0, 0
         if collect or self.s.gate != "ray":
-            in_range, used, pend_used = k.accumulate_frame(
-                *image,
-                self.limits if limits is None else limits,
+            kernel_limits = self.limits if limits is None else limits
+            in_range, used = self._cylinder_rule(chunk, slot, poses, voxels, collect, lists, kernel_limits)
+        if self.s.gate != "point":
+            for frame, pose in zip(chunk, poses, strict=True):
+                used += k.accumulate_rays(
+                    frame.depth,
+                    frame.scale,
+                    self.rays,
+                    pose,
+                    self.limits,
+                    self.s.ray_radius_m,
+                    self.s.height_m / 2,
+                    *voxels,
+                    self.s.gate == "hybrid",
+                )
+        return in_range, used
+
+    def _cylinder_rule(
+        self,
+        chunk: list[PosedFrame],
+        slot: int,
+        poses: np.ndarray,
+        voxels: tuple[np.ndarray, np.ndarray, int, np.ndarray],
+        collect: bool,
+        lists: AxisLists | None,
+        limits: np.ndarray,
+    ) -> tuple[int, int]:
+        """The chunk through ``accumulate_frames``, growing the pending table where the kernel stops."""
+        pend, depths = self.pending[slot], self._stacked(chunk, slot)
+        lists = self.lists if lists is None else lists
+        in_range, used, resume = 0, 0, (0, 0, 0, 0)
+        while True:
+            more_in_range, more_used, pend.used, resume = k.accumulate_frames(
+                depths,
+                chunk[0].scale,
+                self.rays,
+                poses,
+                limits,
                 self.s.voxel_m,
                 self.s.radius_m,
                 self.s.height_m / 2,
@@ -428,17 +496,12 @@ class CylinderMerge:
                 pend.used,
                 collect,
                 self.s.gate == "hybrid",
+                resume,
             )
-        if self.s.gate != "point":
-            used += k.accumulate_rays(
-                *image,
-                self.limits,
-                self.s.ray_radius_m,
-                self.s.height_m / 2,
-                *voxels,
-                self.s.gate == "hybrid",
-            )
-        return in_range, used, pend_used
+            in_range, used = in_range + more_in_range, used + more_used
+            if resume[0] < 0:
+                return in_range, used
+            pend.grow()
 
     # --- end of round ------------------------------------------------------------------------
 
@@ -449,8 +512,8 @@ class CylinderMerge:
         self._initialise(*self._merged_pending())
         if self.n_voxels > first:
             limits = self._limits_around(first)
-            for start in range(0, len(self.buffer), self.threads):
-                batch = self.buffer[start : start + self.threads]
+            for start in range(0, len(self.buffer), self.batch):
+                batch = self.buffer[start : start + self.batch]
                 self._pass(batch, first_voxel=first, collect=False, lists=self.round_lists, limits=limits)
             self._apply(first)
         if self.s.gate != "point":
@@ -711,7 +774,8 @@ class CylinderMerge:
         axis = (self.akeys, self.aids, self.list_start)
         if self.s.gate == "ray":  # every voxel takes its rays: the pixels only feed new voxels
             axis = (*_table(16), np.zeros(1, np.int64))
-        self.lists = AxisLists(k.span_table(*axis, self.list_voxel, self.vkeys), self.list_voxel)
+        spans = k.span_table(*axis, self.list_voxel, self.vkeys, self.lists.spans)
+        self.lists = AxisLists(spans, self.list_voxel)
         if first:  # with no older voxels the whole table is the new voxels' own
             self.round_lists = _lists_of(akeys, owners)
 
@@ -776,6 +840,14 @@ class CylinderMerge:
         )
 
 
+_NO_TABLE = np.zeros((0, 2), np.int64)  # span_table's ``reuse`` where there is none
+
+
+def _stackable(a: PosedFrame, b: PosedFrame) -> bool:
+    """Whether two frames' depths can go to the kernel side by side."""
+    return a.scale == b.scale and a.depth.dtype == b.depth.dtype and a.depth.shape == b.depth.shape
+
+
 def _lists_of(keys: np.ndarray, owners: np.ndarray) -> AxisLists:
     """An axis table of (key, voxel) entries alone."""
     table_keys, table_ids = _table(max(4 * len(keys), 16))
@@ -783,7 +855,7 @@ def _lists_of(keys: np.ndarray, owners: np.ndarray) -> AxisLists:
     _, n_lists = k.register_keys(keys, table_keys, table_ids, 0, ids, 0)
     start, voxels = k.build_lists(ids, owners, n_lists)
     # The new voxels' pass collects no pending points: it never asks whether a key is known.
-    return AxisLists(k.span_table(table_keys, table_ids, start, voxels, _table(16)[0]), voxels)
+    return AxisLists(k.span_table(table_keys, table_ids, start, voxels, _table(16)[0], _NO_TABLE), voxels)
 
 
 def _along_normal(sums: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -61,7 +61,8 @@ SPAN_LOW = np.int64((1 << SPAN_BITS) - 1)
 SPAN_COUNT = np.int64((1 << 29) - 1)
 KNOWN = np.int64(1 << 62)  # the key is in the voxel table: a voxel's, or claimed
 SINGLE = np.int64(1 << 61)  # the list is one voxel, whose id is in the start's place
-RECENT_BITS = 13  # accumulate_frame remembers the span rows of the last keys in 2^13 slots
+RECENT_BITS = 13  # accumulate_frames remembers the span rows of the last keys in 2^13 slots
+BAND_ROWS = 16  # accumulate_frames takes its frames this many image rows at a time
 
 
 @nb.njit(cache=True, inline="always")
@@ -85,8 +86,13 @@ def span_table(
     list_start: np.ndarray,
     list_voxel: np.ndarray,
     voxel_keys: np.ndarray,
+    reuse: np.ndarray,
 ) -> np.ndarray:
-    """The span table of an axis table and its lists, flagging the keys of ``voxel_keys`` KNOWN."""
+    """The span table of an axis table and its lists, flagging the keys of ``voxel_keys`` KNOWN.
+
+    ``reuse`` (a table no longer needed) is filled again where it has the size the table needs:
+    pages of fresh memory cost more than writing them (32 MB a round at 1280x720).
+    """
     filled = 0
     for table in (axis_keys, voxel_keys):
         for s in range(table.shape[0]):
@@ -94,7 +100,11 @@ def span_table(
     capacity = 16
     while capacity < 2 * filled:
         capacity *= 2
-    spans = np.full((capacity, 2), EMPTY, np.int64)
+    if reuse.shape[0] == capacity:
+        spans = reuse
+        spans[:] = EMPTY
+    else:
+        spans = np.full((capacity, 2), EMPTY, np.int64)
     mask = capacity - 1
     for s in range(axis_keys.shape[0]):
         if axis_keys[s] != EMPTY:
@@ -124,7 +134,7 @@ def _put_span(spans: np.ndarray, mask: int, key: np.int64, bits: np.int64) -> No
 
 @nb.njit(cache=True, inline="always")
 def recent_slot(key: np.int64) -> np.int64:
-    """A key's slot among accumulate_frame's recent keys (a multiplicative hash)."""
+    """A key's slot among accumulate_frames' recent keys (a multiplicative hash)."""
     h = np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)
     return np.int64(h >> np.uint64(64 - RECENT_BITS))
 
@@ -287,11 +297,11 @@ def _local_depth(depth: np.ndarray, v: int, u: int) -> float:
 
 
 @nb.njit(cache=True, nogil=True)
-def accumulate_frame(
-    depth: np.ndarray,
+def accumulate_frames(
+    depths: np.ndarray,
     scale: float,
     rays: np.ndarray,
-    pose: np.ndarray,
+    poses: np.ndarray,
     limits: np.ndarray,
     voxel: float,
     radius: float,
@@ -308,14 +318,21 @@ def accumulate_frame(
     pend_used: int,
     collect_pending: bool,
     skip_ray_voxels: bool = False,
-) -> tuple[int, int, int]:
-    """Apply the cylinder rule of one frame's points to the voxels' accumulators.
+    resume: tuple[int, int, int, int] = (0, 0, 0, 0),
+) -> tuple[int, int, int, tuple[int, int, int, int]]:
+    """Apply the cylinder rule of F frames' points to the voxels' accumulators.
+
+    The frames are taken a band of BAND_ROWS image rows at a time, every frame's band in turn: a
+    scan's next frames see the same surface at nearly the same pixels, so the voxel, span and
+    pending rows one frame's band loads from memory are still in cache for the others' (beyond the
+    2 MiB of L2 a random load costs ~200 ns on the bench machine, and those loads are most of a
+    frame's time). With F = 1 the points are taken in the order of the image, as one frame alone.
 
     Args:
-        depth: (H, W) uint16 depth counts.
+        depths: (F, H, W) depth counts (uint16) or metres (float32) of F frames.
         scale: Metres per count.
         rays: (H, W, 3) per-pixel rays (x/z, y/z, 1).
-        pose: base_T_camera.
+        poses: (F, 4, 4) each frame's base_T_camera.
         limits: [zmin, zmax, xmin, ymin, zmin_box, xmax, ymax, zmax_box] (range, then bounding box),
             then the image's extent [xmin, xmax, ymin, ymax] in x/z, y/z and the pinhole [fx, fy, cx,
             cy]. A voxel takes a point only if the voxel itself is within the limits, seen from this
@@ -345,33 +362,111 @@ def accumulate_frame(
         collect_pending: Accumulate points of unknown voxels into the pending table.
         skip_ray_voxels: Leave the voxels flagged in RAY_COLUMN out (``accumulate_rays`` updates
             them: ``gate="hybrid"``).
+        resume: Where to start: (band's first row, frame, row, column), as returned.
 
     Returns:
-        (points in range, points that updated a voxel, pending rows used).
+        (points in range, points that updated a voxel, pending rows used, where it stopped). It
+        stops before a pixel whose voxel needs a pending row when the rows or half the slots are
+        used; the caller grows the table and calls again with ``resume`` = where it stopped. It
+        stops at (-1, 0, 0, 0) when done.
     """
-    height, width = depth.shape
+    frames, height = depths.shape[0], depths.shape[1]
+    # The answers for the keys seen lately: a voxel's pixels come back row after row of the image
+    # (and frame after frame), and this small table stays in cache where the span table misses.
+    recent = np.full((1 << RECENT_BITS, 3), EMPTY)  # key, span, pending row
+    # Whether a frame's camera sees voxel j in range, judged when a point first needs it: 0 not yet,
+    # 1 yes, 2 no.
+    view = np.zeros((frames, active.shape[0]), np.int8)
+    in_range, used, n_pend = 0, 0, pend_used
+    b0, f0, v_start, u_start = resume
+    for v0 in range(b0, height, BAND_ROWS):
+        v1 = min(v0 + BAND_ROWS, height)
+        for f in range(f0 if v0 == b0 else 0, frames):
+            first = v0 == b0 and f == f0
+            band = _accumulate_band(
+                depths[f],
+                scale,
+                rays,
+                poses[f],
+                limits,
+                voxel,
+                radius,
+                half_height,
+                spans,
+                list_voxel,
+                gate,
+                active,
+                first_voxel,
+                acc,
+                pend_keys,
+                pend_vals,
+                pend_stats,
+                n_pend,
+                collect_pending,
+                skip_ray_voxels,
+                view[f],
+                recent,
+                v_start if first else v0,
+                u_start if first else 0,
+                v1,
+            )
+            in_range += band[0]
+            used += band[1]
+            n_pend = band[2]
+            if band[3] < v1:
+                return in_range, used, n_pend, (v0, f, band[3], band[4])
+    return in_range, used, n_pend, (-1, 0, 0, 0)
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _accumulate_band(
+    depth: np.ndarray,
+    scale: float,
+    rays: np.ndarray,
+    pose: np.ndarray,
+    limits: np.ndarray,
+    voxel: float,
+    radius: float,
+    half_height: float,
+    spans: np.ndarray,
+    list_voxel: np.ndarray,
+    gate: np.ndarray,
+    active: np.ndarray,
+    first_voxel: int,
+    acc: np.ndarray,
+    pend_keys: np.ndarray,
+    pend_vals: np.ndarray,
+    pend_stats: np.ndarray,
+    n_pend: int,
+    collect_pending: bool,
+    skip_ray_voxels: bool,
+    view: np.ndarray,
+    recent: np.ndarray,
+    v_start: int,
+    u_start: int,
+    v1: int,
+) -> tuple[int, int, int, int, int]:
+    """``accumulate_frames`` for one frame's pixels from (v_start, u_start) to the end of row v1 - 1.
+
+    Returns:
+        (points in range, points used, pending rows used, and the row and column it stopped at:
+        v1 and 0 when done).
+    """
+    width = depth.shape[1]
     in_range = 0
     used = 0
-    n_pend = pend_used
     r2 = radius * radius
     inv = 1.0 / voxel
     cam = pose[:3, 3]
     m = half_height
     single = False
     last_key, lo, hi, known, row, c = EMPTY, np.int64(0), np.int64(0), True, EMPTY, np.int64(0)
-    # The answers for the keys seen lately: a voxel's pixels come back row after row of the image,
-    # and this small table stays in cache where the span table misses.
-    recent_keys = np.full(1 << RECENT_BITS, EMPTY)
-    recent_span = np.empty(1 << RECENT_BITS, np.int64)
-    recent_row = np.empty(1 << RECENT_BITS, np.int64)
     inv_mid2 = 4.0 / (limits[0] + limits[1]) ** 2
     # No point beyond h / 2 of the range can be in the cylinder of a voxel in range; new voxels' sums
     # take twice that, so the noise of a surface at the limits is not cut at two sigma (sigma = 5 mm).
     cut = 2 * m if collect_pending else m
-    # Whether this camera sees voxel j in range, judged when a point first needs it: 0 not yet, 1 yes, 2 no.
-    view = np.zeros(active.shape[0], np.int8)
-    for v in range(height):
-        for u in range(width):
+    for v in range(v_start, v1):
+        for u in range(u_start if v == v_start else 0, width):
             z = depth[v, u] * scale
             if z < limits[0] - cut or z > limits[1] + cut or z <= 0.0:
                 continue
@@ -400,7 +495,6 @@ def accumulate_frame(
                 & (x1 <= limits[6])
                 & (x2 <= limits[7])
             )
-            in_range += strict
             ix = int(np.floor(x0 * inv))
             iy = int(np.floor(x1 * inv))
             iz = int(np.floor(x2 * inv))
@@ -409,13 +503,21 @@ def accumulate_frame(
                 # Neighbouring pixels mostly fall in the same voxel: probe the tables once per run of them.
                 last_key = key
                 c = recent_slot(key)
-                if recent_keys[c] != key:
-                    recent_keys[c], recent_span[c], recent_row[c] = key, span_of(spans, key), EMPTY
-                span, row = recent_span[c], recent_row[c]
+                if recent[c, 0] != key:
+                    recent[c, 0], recent[c, 1], recent[c, 2] = key, span_of(spans, key), EMPTY
+                span, row = recent[c, 1], recent[c, 2]
                 lo = span & SPAN_LOW
                 hi = lo + ((span >> SPAN_BITS) & SPAN_COUNT)
                 single = (span & SINGLE) != 0
                 known = not collect_pending or (span & KNOWN) != 0
+                # A run of pixels adds at most one pending row (its key's): stop while there is room.
+                if (
+                    not known
+                    and row == EMPTY
+                    and 2 * (n_pend + 1) > min(pend_keys.shape[0], 2 * pend_stats.shape[0])
+                ):
+                    return in_range, used, n_pend, v, u
+            in_range += strict
             hit = False
             for e in range(lo, hi):
                 j = lo if single else list_voxel[e]
@@ -456,11 +558,9 @@ def accumulate_frame(
                 zs = _local_depth(depth, v, u) * scale
                 if not limits[0] <= zs <= limits[1]:
                     continue
-            if 2 * (n_pend + 1) > pend_keys.shape[0] or n_pend >= pend_stats.shape[0]:
-                continue  # table full: the caller grows it and these points are seen again next round
             if row == EMPTY:
                 row = insert(pend_keys, pend_vals, key, np.int64(n_pend))
-                recent_row[c] = row
+                recent[c, 2] = row
                 if row == n_pend:
                     n_pend += 1
             q0 = x0 - ix * voxel
@@ -484,7 +584,7 @@ def accumulate_frame(
             st[11] += w * (cam[1] - x1)
             st[12] += w * (cam[2] - x2)
             st[STRICT_COLUMN] += strict
-    return in_range, used, n_pend
+    return in_range, used, n_pend, v1, 0
 
 
 @nb.njit(cache=True)
@@ -899,7 +999,7 @@ def accumulate_rays(
     voxel in range of this camera is projected into the image and only the pixels around it are read.
 
     With ``flagged_only`` only the voxels flagged in RAY_COLUMN are updated (``gate="hybrid"``),
-    without it all (``gate="ray"``); the other arguments are ``accumulate_frame``'s.
+    without it all (``gate="ray"``); the other arguments are ``accumulate_frames``' (for one frame).
 
     Returns:
         The (pixel, voxel) pairs accepted.

@@ -105,6 +105,7 @@ class MergeSink:
     def __init__(self, merger: CylinderMerge, poser: LivePoser, depth_unit_m: float) -> None:
         self.merger, self.poser, self.unit = merger, poser, depth_unit_m
         self.index = 0
+        self.batch: list[PosedFrame] = []  # posed frames for the merger's next add_many
         self.cloud: VoxelCloud | None = None
 
     def begin(self, stamp_ns: int) -> None:
@@ -114,12 +115,17 @@ class MergeSink:
         """Pose what can be posed and merge it."""
         ready = self.poser.frame(item) if isinstance(item, DepthFrame) else self.poser.joint(item)
         for frame, base_T_camera in ready:
-            self.merger.add(PosedFrame(self.index, frame.stamp_ns, frame.depth, self.unit, base_T_camera))
+            self.batch.append(PosedFrame(self.index, frame.stamp_ns, frame.depth, self.unit, base_T_camera))
             self.index += 1
+        if len(self.batch) >= self.merger.batch:
+            self.merger.add_many(self.batch)
+            self.batch = []
 
     def end(self, stats: CaptureStats, last_stamp_ns: int) -> None:
         """Close the last round."""
         self.poser.finish()
+        self.merger.add_many(self.batch)
+        self.batch = []
         self.cloud = self.merger.finish()
         self.cloud.counts.update(self.poser.counts)
         self.cloud.counts["frames_dropped"] = stats.frames_dropped

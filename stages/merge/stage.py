@@ -90,9 +90,9 @@ def merge_frames(
         merger = CylinderMerge(camera, settings.cylinder)
         batch: list[PosedFrame] = []
         done = 0
-        for frame in read_ahead(frames, 2 * merger.threads):
+        for frame in read_ahead(frames, merger.batch):
             batch.append(frame)
-            if len(batch) == merger.threads:
+            if len(batch) == merger.batch:
                 merger.add_many(batch)
                 done += len(batch)
                 batch = []
