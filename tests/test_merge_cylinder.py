@@ -156,7 +156,7 @@ def test_the_span_table_answers_as_the_axis_and_voxel_tables_do() -> None:
     axis_keys, axis_ids = np.full(1 << 13, kernels.EMPTY), np.full(1 << 13, kernels.EMPTY)
     entries = np.concatenate([axis, axis[::3]])  # keys listed more than once: lists of 1 and 2
     ids = np.empty(len(entries), np.int64)
-    _, n_lists = kernels.register_keys(entries, axis_keys, axis_ids, 0, ids, 0)
+    n_lists = kernels.register_keys(entries, axis_keys, axis_ids, 0, ids)
     start, voxels_of = kernels.build_lists(ids, 100 + np.arange(len(entries)), n_lists)
     voxel_keys, voxel_vals = np.full(1 << 12, kernels.EMPTY), np.full(1 << 12, kernels.EMPTY)
     kernels.insert_all(voxel_keys, voxel_vals, voxels, 0)

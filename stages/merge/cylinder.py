@@ -786,11 +786,10 @@ class CylinderMerge:
             size = max(end, 2 * len(self.entry_list))
             self.entry_list, self.entry_voxel = _grown(self.entry_list, size), _grown(self.entry_voxel, size)
         ids = self.entry_list[self.n_links : end]
-        # Room for every key at once (so register_keys never stops half way): doubling as it filled
-        # rehashed the table three times a round.
+        # Room for every key at once: doubling as it filled rehashed the table three times a round.
         if 2 * (self.n_lists + len(keys)) > len(self.akeys):
             self.akeys, self.aids = _rehashed(self.akeys, self.aids, 2 * (self.n_lists + len(keys)))
-        _, self.n_lists = k.register_keys(keys, self.akeys, self.aids, self.n_lists, ids, 0)
+        self.n_lists = k.register_keys(keys, self.akeys, self.aids, self.n_lists, ids)
         self.entry_voxel[self.n_links : end] = owners
         self.n_links = end
         self.list_start, self.list_voxel = k.build_lists(
@@ -852,7 +851,7 @@ def _lists_of(keys: np.ndarray, owners: np.ndarray) -> AxisLists:
     """An axis table of (key, voxel) entries alone."""
     table_keys, table_ids = _table(max(4 * len(keys), 16))
     ids = np.empty(len(keys), np.int64)
-    _, n_lists = k.register_keys(keys, table_keys, table_ids, 0, ids, 0)
+    n_lists = k.register_keys(keys, table_keys, table_ids, 0, ids)
     start, voxels = k.build_lists(ids, owners, n_lists)
     # The new voxels' pass collects no pending points: it never asks whether a key is known.
     return AxisLists(k.span_table(table_keys, table_ids, start, voxels, _table(16)[0], _NO_TABLE), voxels)

@@ -919,23 +919,21 @@ def axis_entries(
 
 @nb.njit(cache=True)
 def register_keys(
-    keys: np.ndarray, table_keys: np.ndarray, table_ids: np.ndarray, n_keys: int, ids: np.ndarray, start: int
-) -> tuple[int, int]:
-    """Give keys[e] their list number in ``ids[e]`` (a new key gets the next), from ``start`` on.
+    keys: np.ndarray, table_keys: np.ndarray, table_ids: np.ndarray, n_keys: int, ids: np.ndarray
+) -> int:
+    """Give keys[e] their list number in ``ids[e]`` (a new key gets the next).
 
-    Stops before the table passes half full, so the caller can grow it and go on.
+    The caller sizes the table for twice the keys it will hold: a full table would probe for good.
 
     Returns:
-        (entries done, keys in the table).
+        The keys in the table.
     """
-    for e in range(start, keys.shape[0]):
-        if 2 * (n_keys + 1) > table_keys.shape[0]:
-            return e, n_keys
+    for e in range(keys.shape[0]):
         kid = insert(table_keys, table_ids, keys[e], np.int64(n_keys))
         if kid == n_keys:
             n_keys += 1
         ids[e] = kid
-    return keys.shape[0], n_keys
+    return n_keys
 
 
 @nb.njit(cache=True)
