@@ -432,21 +432,37 @@ def test_with_borrowed_normals_a_surface_is_covered_out_to_where_it_is_seen(borr
         assert np.mean(cloud.normals[rim, 2] > 0.98) > 0.95
 
 
-@pytest.mark.parametrize(("free_space_m", "kept"), [(0.003, False), (1.0, True)])
-def test_a_voxel_the_cameras_see_through_is_left_out(free_space_m: float, kept: bool) -> None:
+@pytest.mark.parametrize(
+    ("free_space_m", "patch_sigma", "kept"),
+    [(0.003, PAPER_SIGMA, False), (0.003, 0.0003, False), (1.0, PAPER_SIGMA, True)],
+)
+def test_a_voxel_the_cameras_see_through_is_left_out(
+    free_space_m: float, patch_sigma: float, kept: bool
+) -> None:
     # A 40 mm patch 15 mm above the plane in the first round, gone after it: its voxels keep their
     # points (the plane's are beyond h / 2 of them), but every later view sees the plane through them.
+    # A patch seen with little noise gives voxels that keep the point rule: in a scan this noisy the
+    # test judges them too.
     frames = plane_frames(45, PAPER_SIGMA, seed=5)
     rng = np.random.default_rng(6)
     for frame in frames[:15]:
         hit = 0.335 * CAMERA.rays
         patch = (np.abs(hit[..., 0] - frame.base_T_camera[0, 3]) < 0.02) & (np.abs(hit[..., 1]) < 0.02)
-        noisy = 0.335 + PAPER_SIGMA * rng.standard_normal(patch.sum())
+        noisy = 0.335 + patch_sigma * rng.standard_normal(patch.sum())
         frame.depth[patch] = noisy.astype(np.float32)
     cloud = paper_noise(frames, free_space_m=free_space_m).finish()
     above = int(np.sum(cloud.points[:, 2] > 0.010))
     assert above > 150 if kept else above < 20  # a few at the patch's rim stay
     assert (cloud.counts["voxels_seen_through"] > 150) != kept
+
+
+@pytest.mark.parametrize(("sigma", "every"), [(0.0003, False), (PAPER_SIGMA, True)])
+def test_the_free_space_test_judges_every_voxel_only_in_a_noisy_scan(sigma: float, every: bool) -> None:
+    # Below r of noise a voxel cannot drift free_space_m off its surface, and the point-rule voxels
+    # that fail are true edges within a pixel of the drop: the test then judges the ray-rule ones only.
+    merger = paper_noise(plane_frames(12, sigma, seed=3), min_range_m=0.2, max_range_m=0.6)
+    merger.end_round()
+    assert merger._judges_every_voxel(merger.n_voxels) is every
 
 
 def test_frames_that_see_a_surface_beyond_the_range_do_not_bias_its_start() -> None:

@@ -39,7 +39,8 @@ whose rays meet its plane within ``ray_radius_m`` (2 mm) of its centroid (``accu
 which pixels count then does not depend on their noise, and a shadow or another face near the voxel,
 which takes away one side of the noise the point rule would gather from the rays around it, cannot
 bias it. At the end of each round such a voxel is also tested for free space (``seen_through``): one
-that the cameras see through is left out of the cloud.
+that most views see through, or see a surface before, is left out of the cloud. Where the scan's
+noise is above r every voxel is tested, as noise can then leave a point-rule voxel off the surface too.
 
 Centroids follow eq. 11, the (weighted) running mean of the points their cylinder accepted. Per voxel
 the merge keeps n (points accepted), the spread sigma of their offsets along the normal, and the predicted
@@ -64,8 +65,9 @@ from cellscan.stages.merge.source import MergeError, PosedFrame
 
 STAT_COLUMNS = 14
 # count, then weighted: weight, offsets (3), along the normal, its square; then the free-space test's
-# views of the centroid and the sum of their depth residuals (kernels.RESIDUAL_COLUMN)
-ACC_COLUMNS = 9
+# views of the centroid, those that see past it and those that see a surface before it
+# (kernels.RESIDUAL_COLUMN)
+ACC_COLUMNS = 10
 MIN_NEIGHBOURHOOD = 30
 # A voxel is noisy when its points' spread along the normal exceeds this share of the cylinder radius:
 # then noise moves points sideways across the cylinder, and the tests of its one-sided effects count.
@@ -103,13 +105,14 @@ class CylinderSettings:
         ray_radius_m: The ray rule's r: how far from the centroid a pixel's ray may meet the voxel's
             plane. It sets how much surface each voxel averages where the noise is high (the voxel's
             own 2 mm rather than the paper's 1 mm: at sigma = 5 mm four times the rays, half the noise).
-        free_space_m: A voxel that takes the ray rule is left out of the cloud when, on average, the
-            pixels its centroid projects to see a surface further than this behind or in front of
-            it (in depth; each view clipped to h / 2, views from behind its plane or where a surface
-            more than h / 2 in front hides it left out), taken at the end of each round with the
-            centroid that round gave. The cameras see through it, or a surface lies before it: at
-            sigma = 5 mm edges and small features leave voxels with wrong normals up to h / 2 off
-            the surface.
+        free_space_m: A voxel is left out of the cloud when most of the views of its centroid (more
+            than half, at least MIN_RESIDUAL_VIEWS) see a surface more than this behind it or in
+            front of it, in depth (views from behind its plane, or where a surface more than h / 2 in
+            front hides it, left out), each taken at the end of its round with the centroid that
+            round gave. The cameras see through it, or a surface lies before it: at sigma = 5 mm
+            edges, bores and small features leave voxels with wrong normals up to h / 2 off the
+            surface. The test judges the ray-rule voxels, and every voxel once the scan's noise (the
+            median spread along the normal) exceeds r (``_seen_through``).
         height_m: Cylinder height h (paper: 3 sigma + 5 mm = 20 mm).
         buffer_s: Length of a round (live buffer), seconds of frame stamps.
         min_points: Points within the strict range and box a voxel needs in a round to be initialised.
@@ -534,11 +537,12 @@ class CylinderMerge:
         """
         v = self.n_voxels
         active = self.active[:v]
+        every = self._judges_every_voxel(v)
 
         def run(frame: PosedFrame, slot: int) -> None:
             pose = np.ascontiguousarray(frame.base_T_camera, np.float64)
-            args = (self.limits, self.s.height_m / 2, self.gate, active, self.acc[slot])
-            k.seen_through(frame.depth, frame.scale, self.rays, pose, *args, self.s.gate == "hybrid")
+            args = (self.limits, self.s.height_m / 2, self.s.free_space_m, self.gate, active, self.acc[slot])
+            k.seen_through(frame.depth, frame.scale, self.rays, pose, *args, not every)
 
         for start in range(0, len(self.buffer), self.threads):
             self._map_slots(self.buffer[start : start + self.threads], run)
@@ -810,14 +814,47 @@ class CylinderMerge:
 
     # --- output ------------------------------------------------------------------------------
 
+    def _seen_through(self, v: int) -> np.ndarray:
+        """Which of the first ``v`` voxels fail the free-space test: most views see past or before them.
+
+        The test is a median's: a voxel on the surface has at most half its views off by more than
+        free_space_m whatever its noise, where the mean of clipped residuals let a few views of a
+        background decide. It judges the ray-rule voxels (all with ``gate="ray"``), and every voxel
+        once the scan's noise (the median spread along the normal) is above r: then noise can carry
+        a point-rule voxel free_space_m off the surface (into a bore, beside a ring). At lower noise
+        the point-rule voxels that fail are true edges, whose centroid lies within a pixel of the
+        drop so that its pixel sees the background (133 on part A at D415 noise, all within 0.06 mm
+        of the surface).
+        """
+        sums = self.sums[:v]
+        views = sums[:, k.RESIDUAL_COLUMN]
+        off = np.maximum(sums[:, k.RESIDUAL_COLUMN + 1], sums[:, k.RESIDUAL_COLUMN + 2])
+        judged = self.gate[:v, k.RAY_COLUMN] != 0.0
+        if self._judges_every_voxel(v):
+            judged[:] = True
+        return np.asarray(judged & (views >= MIN_RESIDUAL_VIEWS) & (2 * off > views))
+
+    def _judges_every_voxel(self, v: int) -> bool:
+        """Whether the free-space test judges every voxel (else the ray-rule ones only).
+
+        It does with ``gate="ray"``, and once the median spread along the normal of the voxels with
+        enough points to tell (the scan's noise) is above r.
+        """
+        if self.s.gate == "ray":
+            return True
+        sums = self.sums[:v]
+        known = sums[self.active[:v] & (sums[:, 0] >= MIN_SPREAD_POINTS)]
+        if not len(known):
+            return False
+        _, variance = _along_normal(known)
+        return bool(np.median(variance) > self.s.radius_m**2)
+
     def cloud(self) -> VoxelCloud:
         """The merged cloud of the voxels seen so far."""
         v = self.n_voxels
         sums = self.sums[:v]
         keep = self.active[:v] & (sums[:, 0] >= max(1, self.s.min_observations))
-        views = sums[:, k.RESIDUAL_COLUMN]
-        residual = np.abs(sums[:, k.RESIDUAL_COLUMN + 1] / np.maximum(views, 1.0))
-        seen_through = keep & (views >= MIN_RESIDUAL_VIEWS) & (residual > self.s.free_space_m)
+        seen_through = keep & self._seen_through(v)
         keep &= ~seen_through
         n = sums[keep, 0]
         _, variance = _along_normal(sums[keep])

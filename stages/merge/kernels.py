@@ -17,7 +17,9 @@ nb.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]  # type: ignore
 EMPTY = np.int64(-1)
 NOISY_COLUMN = 6  # gate: 1.0 where the voxel is noisy (its points spread along the normal beyond r)
 RAY_COLUMN = 7  # gate: 1.0 where gate="hybrid" gives the voxel the ray rule (spread beyond 2 r)
-RESIDUAL_COLUMN = 7  # accumulator: the free-space test's views of a centroid, then their depth residuals' sum
+# accumulator: the free-space test's views of a centroid, then those of them that saw a surface more
+# than free_space_m beyond it, then those that saw one more than free_space_m before it
+RESIDUAL_COLUMN = 7
 MAX_WEIGHT = 2.0  # the density weights' bound, either way
 LOCAL_REACH = 2  # pixels: the stencil of _local_depth
 STRICT_COLUMN = 13  # pending stats: count of the points within the strict limits
@@ -1069,16 +1071,18 @@ def seen_through(
     pose: np.ndarray,
     limits: np.ndarray,
     half_height: float,
+    free_space: float,
     gate: np.ndarray,
     active: np.ndarray,
     acc: np.ndarray,
     flagged_only: bool,
 ) -> None:
-    """What the camera sees through each voxel's centroid, for the free-space test.
+    """What the camera sees at each voxel's centroid, for the free-space test.
 
-    Each voxel in range (with ``flagged_only``, each flagged in RAY_COLUMN) is projected into the
-    image; its row counts the view in RESIDUAL_COLUMN and adds, in the next, how far behind the
-    centroid (in depth) its pixel sees a surface, clipped to h / 2. A view from behind the voxel's
+    Each active voxel in range (with ``flagged_only``, each flagged in RAY_COLUMN) is projected into
+    the image; its row counts the view in
+    RESIDUAL_COLUMN, and in the next two whether its pixel sees a surface more than ``free_space``
+    behind the centroid (in depth), or more than that in front of it. A view from behind the voxel's
     plane, or where a surface more than h / 2 in front of the centroid hides it, says nothing and is
     left out.
     """
@@ -1111,4 +1115,7 @@ def seen_through(
         if w0 * gate[j, 3] + w1 * gate[j, 4] + w2 * gate[j, 5] >= 0.0:
             continue  # the camera is behind the voxel's plane: it cannot see it
         acc[j, RESIDUAL_COLUMN] += 1.0
-        acc[j, RESIDUAL_COLUMN + 1] += min(z - zc, half_height)
+        if z - zc > free_space:
+            acc[j, RESIDUAL_COLUMN + 1] += 1.0
+        elif z - zc < -free_space:
+            acc[j, RESIDUAL_COLUMN + 2] += 1.0
