@@ -456,13 +456,18 @@ def test_a_voxel_the_cameras_see_through_is_left_out(
     assert (cloud.counts["voxels_seen_through"] > 150) != kept
 
 
-@pytest.mark.parametrize(("sigma", "every"), [(0.0003, False), (PAPER_SIGMA, True)])
-def test_the_free_space_test_judges_every_voxel_only_in_a_noisy_scan(sigma: float, every: bool) -> None:
-    # Below r of noise a voxel cannot drift free_space_m off its surface, and the point-rule voxels
-    # that fail are true edges within a pixel of the drop: the test then judges the ray-rule ones only.
-    merger = paper_noise(plane_frames(12, sigma, seed=3), min_range_m=0.2, max_range_m=0.6)
-    merger.end_round()
-    assert merger._judges_every_voxel(merger.n_voxels) is every
+def test_flying_pixels_start_no_voxels() -> None:
+    # Every other pixel of every other row in a patch sees 30 mm in front of the plane, as flying
+    # pixels between an edge and the background do: no neighbour shares its depth. Together they
+    # make a surface with points enough for voxels, but such pixels start none. (The free-space
+    # test, which would catch the voxels afterwards, is off here.)
+    frames = plane_frames(30, 0.0003, seed=4)
+    rows, cols = np.meshgrid(np.arange(80, 160, 2), np.arange(160, 260, 2), indexing="ij")
+    for frame in frames:
+        frame.depth[rows, cols] = np.float32(0.32)
+    cloud = run(frames, free_space_m=1.0).finish()
+    assert len(cloud.points) > 10_000
+    assert int(np.sum(cloud.points[:, 2] > 0.01)) == 0
 
 
 def test_frames_that_see_a_surface_beyond_the_range_do_not_bias_its_start() -> None:

@@ -38,9 +38,10 @@ Those corrections serve the paper's rule, which takes the points lying in the cy
 whose rays meet its plane within ``ray_radius_m`` (2 mm) of its centroid (``accumulate_rays``):
 which pixels count then does not depend on their noise, and a shadow or another face near the voxel,
 which takes away one side of the noise the point rule would gather from the rays around it, cannot
-bias it. At the end of each round such a voxel is also tested for free space (``seen_through``): one
-that most views see through, or see a surface before, is left out of the cloud. Where the scan's
-noise is above r every voxel is tested, as noise can then leave a point-rule voxel off the surface too.
+bias it. At the end of each round every voxel is also tested for free space (``seen_through``): one
+that most views see through, or see a surface before, is left out of the cloud. And a pixel that no
+neighbour sees within h / 2 of its depth (a flying pixel, between an edge and the background behind
+it) starts no new voxel.
 
 Centroids follow eq. 11, the (weighted) running mean of the points their cylinder accepted. Per voxel
 the merge keeps n (points accepted), the spread sigma of their offsets along the normal, and the predicted
@@ -111,8 +112,7 @@ class CylinderSettings:
             front hides it, left out), each taken at the end of its round with the centroid that
             round gave. The cameras see through it, or a surface lies before it: at sigma = 5 mm
             edges, bores and small features leave voxels with wrong normals up to h / 2 off the
-            surface. The test judges the ray-rule voxels, and every voxel once the scan's noise (the
-            median spread along the normal) exceeds r (``_seen_through``).
+            surface, and flying pixels voxels in free space (``_seen_through``).
         height_m: Cylinder height h (paper: 3 sigma + 5 mm = 20 mm).
         buffer_s: Length of a round (live buffer), seconds of frame stamps.
         min_points: Points within the strict range and box a voxel needs in a round to be initialised.
@@ -537,12 +537,11 @@ class CylinderMerge:
         """
         v = self.n_voxels
         active = self.active[:v]
-        every = self._judges_every_voxel(v)
 
         def run(frame: PosedFrame, slot: int) -> None:
             pose = np.ascontiguousarray(frame.base_T_camera, np.float64)
             args = (self.limits, self.s.height_m / 2, self.s.free_space_m, self.gate, active, self.acc[slot])
-            k.seen_through(frame.depth, frame.scale, self.rays, pose, *args, not every)
+            k.seen_through(frame.depth, frame.scale, self.rays, pose, *args)
 
         for start in range(0, len(self.buffer), self.threads):
             self._map_slots(self.buffer[start : start + self.threads], run)
@@ -818,36 +817,17 @@ class CylinderMerge:
         """Which of the first ``v`` voxels fail the free-space test: most views see past or before them.
 
         The test is a median's: a voxel on the surface has at most half its views off by more than
-        free_space_m whatever its noise, where the mean of clipped residuals let a few views of a
-        background decide. It judges the ray-rule voxels (all with ``gate="ray"``), and every voxel
-        once the scan's noise (the median spread along the normal) is above r: then noise can carry
-        a point-rule voxel free_space_m off the surface (into a bore, beside a ring). At lower noise
-        the point-rule voxels that fail are true edges, whose centroid lies within a pixel of the
-        drop so that its pixel sees the background (133 on part A at D415 noise, all within 0.06 mm
-        of the surface).
+        free_space_m whatever its noise, where a mean of clipped residuals let a few views of a
+        background decide. Every voxel is judged, whichever rule gates it: at sigma = 5 mm noise
+        leaves point-rule voxels off the surface too (in a bore, beside a ring), and at any noise
+        flying pixels leave voxels in free space. At D415 noise it also fails true edges whose
+        centroid lies within a pixel of the drop, so that its pixel sees the background (135 of
+        66,046 voxels on part A, all within 0.06 mm of the surface).
         """
         sums = self.sums[:v]
         views = sums[:, k.RESIDUAL_COLUMN]
         off = np.maximum(sums[:, k.RESIDUAL_COLUMN + 1], sums[:, k.RESIDUAL_COLUMN + 2])
-        judged = self.gate[:v, k.RAY_COLUMN] != 0.0
-        if self._judges_every_voxel(v):
-            judged[:] = True
-        return np.asarray(judged & (views >= MIN_RESIDUAL_VIEWS) & (2 * off > views))
-
-    def _judges_every_voxel(self, v: int) -> bool:
-        """Whether the free-space test judges every voxel (else the ray-rule ones only).
-
-        It does with ``gate="ray"``, and once the median spread along the normal of the voxels with
-        enough points to tell (the scan's noise) is above r.
-        """
-        if self.s.gate == "ray":
-            return True
-        sums = self.sums[:v]
-        known = sums[self.active[:v] & (sums[:, 0] >= MIN_SPREAD_POINTS)]
-        if not len(known):
-            return False
-        _, variance = _along_normal(known)
-        return bool(np.median(variance) > self.s.radius_m**2)
+        return np.asarray((views >= MIN_RESIDUAL_VIEWS) & (2 * off > views))
 
     def cloud(self) -> VoxelCloud:
         """The merged cloud of the voxels seen so far."""

@@ -283,6 +283,17 @@ def _density_weight(
 
 
 @nb.njit(cache=True, inline="always")
+def _has_depth_neighbour(depth: np.ndarray, v: int, u: int, tolerance: float) -> bool:
+    """Whether one of the 8 pixels around (v, u) sees a depth within ``tolerance`` (counts) of its own."""
+    d = depth[v, u]
+    for y in range(max(v - 1, 0), min(v + 2, depth.shape[0])):
+        for x in range(max(u - 1, 0), min(u + 2, depth.shape[1])):
+            if (y != v or x != u) and depth[y, x] > 0 and abs(depth[y, x] - d) <= tolerance:
+                return True
+    return False
+
+
+@nb.njit(cache=True, inline="always")
 def _local_depth(depth: np.ndarray, v: int, u: int) -> float:
     """Mean depth (counts) of the valid pixels of a 5 x 5 stencil, every other one, around (v, u)."""
     total, count = 0.0, 0
@@ -553,6 +564,10 @@ def _accumulate_band(
             if hit:
                 used += 1
             if known:
+                continue
+            # A flying pixel (a depth between a foreground edge and the background behind it) has no
+            # neighbour at its depth: it must not start voxels in free space.
+            if not _has_depth_neighbour(depth, v, u, half_height / scale):
                 continue
             # The range decides on where the surface is, not on this noisy sample (which would keep one
             # tail of the noise at the limits and bias the new voxel's start): its neighbours' depth.
@@ -1075,12 +1090,10 @@ def seen_through(
     gate: np.ndarray,
     active: np.ndarray,
     acc: np.ndarray,
-    flagged_only: bool,
 ) -> None:
     """What the camera sees at each voxel's centroid, for the free-space test.
 
-    Each active voxel in range (with ``flagged_only``, each flagged in RAY_COLUMN) is projected into
-    the image; its row counts the view in
+    Each active voxel in range is projected into the image; its row counts the view in
     RESIDUAL_COLUMN, and in the next two whether its pixel sees a surface more than ``free_space``
     behind the centroid (in depth), or more than that in front of it. A view from behind the voxel's
     plane, or where a surface more than h / 2 in front of the centroid hides it, says nothing and is
@@ -1090,7 +1103,7 @@ def seen_through(
     fx, fy, cx, cy = limits[12], limits[13], limits[14], limits[15]
     cam0, cam1, cam2 = pose[0, 3], pose[1, 3], pose[2, 3]
     for j in range(active.shape[0]):
-        if not active[j] or (flagged_only and gate[j, RAY_COLUMN] == 0.0):
+        if not active[j]:
             continue
         c0, c1, c2 = gate[j, 0], gate[j, 1], gate[j, 2]
         if not (

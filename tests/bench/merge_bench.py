@@ -1,10 +1,10 @@
 """Merge benchmark: accuracy, speed, memory and uncertainty honesty, beside Open3D TSDF in one run.
 
 - Accuracy: simulated scans (ground truth) of parts A-D and the plate, at the D415 noise formula and
-  at the paper's sigma = 5 mm, merged by the cylinder merge and by the baselines at the same voxel
-  size; mean, RMS, p95 and max distance to the true surface, over all output points and over those
-  on the surface observable within the acceptable range (the same surface for every method), and
-  coverage of the observable surface.
+  at the paper's sigma = 5 mm (and part A at D415 noise with flying pixels), merged by the cylinder
+  merge and by the baselines at the same voxel size; mean, RMS, p95 and max distance to the true
+  surface, over all output points and over those on the surface observable within the acceptable
+  range (the same surface for every method), and coverage of the observable surface.
 - Speed: frames per second of the whole merge (reading the ingest artefacts included) at 848x480 and
   1280x720, as a ratio to TSDF integration on the same frames.
 - Memory: peak RSS of the merge for 300, 900 and 2700 frames of the same scan (its frames fed 1, 3
@@ -51,6 +51,15 @@ CYLINDER_VARIANTS = {
     "cylinder_borrow": {"borrow_normals": True},
 }
 ACCURACY_SCENES = ("part_a", "part_b", "part_c", "part_d", "plate")
+# The simulator's depth models by the name the rows carry: its presets, and D415 noise with flying
+# pixels (half the depth-edge pixels take a depth between the edge and the background: no public
+# figure gives a D415's rate, so it is a stress case, run on part A only).
+NOISE_MODELS: dict[str, tuple[str, dict[str, float]]] = {
+    "d415": ("d415", {}),
+    "paper": ("paper", {}),
+    "flying": ("d415", {"flying_pixel_rate": 0.5}),
+}
+ACCURACY_SCANS = (*((s, n) for s in ACCURACY_SCENES for n in ("d415", "paper")), ("part_a", "flying"))
 
 
 def scan(scene: str, noise: str, width: int, height: int, frames: int) -> Path:
@@ -64,7 +73,8 @@ def scan(scene: str, noise: str, width: int, height: int, frames: int) -> Path:
     recording, ws = BENCH_DIR / name, BENCH_DIR / f"{name}.ws"
     if not (recording / "metadata.yaml").exists():
         BENCH_DIR.mkdir(parents=True, exist_ok=True)
-        model = DepthNoiseModel.preset(noise)  # type: ignore[arg-type]
+        preset, overrides = NOISE_MODELS[noise]
+        model = DepthNoiseModel.preset(preset, **overrides)  # type: ignore[arg-type]
         spec = SimScanSpec(scene=scene, width=width, height=height, noise=model, seed=1)
         simulate_capture(recording, spec, max_frames=frames)
     run_stage(ws, "ingest", IngestSettings(), {"recording": recording})
@@ -112,43 +122,50 @@ def merged(ws: Path, method: str, noise: str) -> tuple[Any, float]:
     return cloud, seconds
 
 
-def accuracy_rows(frames: int) -> list[dict[str, Any]]:
-    """Accuracy of every method on every scan."""
+def accuracy_rows(frames: int, kept: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+    """Accuracy of every method on every scan; rows of ``kept`` for the baselines where it has them."""
     from cellscan.recordings.sim.truth import read_truth_poses, truth_dir
     from cellscan.stages.merge import evaluate
     from cellscan.stages.merge.source import read_camera
 
     rows = []
-    for scene in ACCURACY_SCENES:
-        for noise in ("d415", "paper"):
-            ws = scan(scene, noise, 848, 480, frames)
-            recording = ws.with_suffix("")
-            import open3d as o3d
+    for scene, noise in ACCURACY_SCANS:
+        ws = scan(scene, noise, 848, 480, frames)
+        recording = ws.with_suffix("")
+        import open3d as o3d
 
-            surface = evaluate.Surface(o3d.io.read_triangle_mesh(truth_dir(recording) / "scene.ply"))
-            camera, _ = read_camera(ws / "ingest")
-            _, poses = read_truth_poses(recording)
-            observable = evaluate.observable_surface(
-                surface, poses, camera, 0.30, 0.45, samples=1_000_000, stride=10
-            )
-            for method in METHODS:
-                cloud, seconds = merged(ws, method, noise)
-                acc = evaluate.accuracy_in_range(cloud.points, surface, poses, camera, 0.30, 0.45)
-                row = {
-                    "scene": scene,
-                    "noise": noise,
-                    "method": method,
-                    "frames": frames,
-                    "points": len(cloud.points),
-                    **{k[:-2] + "_mm": round(v * 1e3, 4) for k, v in acc.items() if k.endswith("_m")},
-                    "in_range_share": round(acc["in_range_share"], 4),
-                    "coverage": round(evaluate.coverage(cloud.points, observable), 4),
-                    "fps": round(frames / seconds, 1),
-                }
-                if method.startswith("cylinder"):
-                    row.update(honesty(cloud, surface))
-                rows.append(row)
-                print(json.dumps(row), file=sys.stderr)
+        surface = evaluate.Surface(o3d.io.read_triangle_mesh(truth_dir(recording) / "scene.ply"))
+        camera, _ = read_camera(ws / "ingest")
+        _, poses = read_truth_poses(recording)
+        observable = evaluate.observable_surface(
+            surface, poses, camera, 0.30, 0.45, samples=1_000_000, stride=10
+        )
+        for method in METHODS:
+            old = [
+                r
+                for r in kept or ()
+                if (r["scene"], r["noise"], r["method"], r["frames"]) == (scene, noise, method, frames)
+            ]
+            if old and method not in CYLINDER_VARIANTS:
+                rows.append(old[0])
+                continue
+            cloud, seconds = merged(ws, method, noise)
+            acc = evaluate.accuracy_in_range(cloud.points, surface, poses, camera, 0.30, 0.45)
+            row = {
+                "scene": scene,
+                "noise": noise,
+                "method": method,
+                "frames": frames,
+                "points": len(cloud.points),
+                **{k[:-2] + "_mm": round(v * 1e3, 4) for k, v in acc.items() if k.endswith("_m")},
+                "in_range_share": round(acc["in_range_share"], 4),
+                "coverage": round(evaluate.coverage(cloud.points, observable), 4),
+                "fps": round(frames / seconds, 1),
+            }
+            if method.startswith("cylinder"):
+                row.update(honesty(cloud, surface))
+            rows.append(row)
+            print(json.dumps(row), file=sys.stderr)
     return rows
 
 
@@ -281,6 +298,11 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--keep-accuracy", action="store_true", help="Reuse the accuracy rows of --out.")
     parser.add_argument("--keep-speed", action="store_true", help="Reuse the speed and memory rows of --out.")
+    parser.add_argument(
+        "--keep-baselines",
+        action="store_true",
+        help="Reuse the baselines' accuracy rows of --out (TSDF, append), for a change to the cylinder merge alone.",
+    )
     args = parser.parse_args()
     result: dict[str, Any] = {
         "benchmark": "merge: accuracy, speed, memory, uncertainty honesty (cylinder merge vs Open3D TSDF)",
@@ -290,7 +312,12 @@ def main() -> None:
     if args.keep_accuracy and args.out.exists():
         result["accuracy"] = json.loads(args.out.read_text())["accuracy"]
     else:
-        result["accuracy"] = accuracy_rows(args.frames)
+        kept = (
+            json.loads(args.out.read_text())["accuracy"]
+            if args.keep_baselines and args.out.exists()
+            else None
+        )
+        result["accuracy"] = accuracy_rows(args.frames, kept)
     if args.keep_speed and args.out.exists():
         previous = json.loads(args.out.read_text())
         result["speed"], result["memory"] = previous["speed"], previous["memory"]
