@@ -456,6 +456,19 @@ def test_a_voxel_the_cameras_see_through_is_left_out(
     assert (cloud.counts["voxels_seen_through"] > 150) != kept
 
 
+@pytest.mark.parametrize("dtype", [np.uint16, np.float32])
+def test_a_pixel_has_a_depth_neighbour_nearer_or_farther(dtype: type) -> None:
+    # In uint16 counts a neighbour 3 counts nearer must not wrap around to a difference of 2^64 - 3.
+    depth: np.ndarray = np.full((3, 3), 400, dtype)
+    depth[1, 1] = 403
+    assert kernels._has_depth_neighbour(depth, 1, 1, 10.0)
+    depth[1, 1] = 450  # 50 counts from every neighbour: a flying pixel
+    assert not kernels._has_depth_neighbour(depth, 1, 1, 10.0)
+    depth[:] = 0
+    depth[1, 1] = 400  # no valid neighbour at all
+    assert not kernels._has_depth_neighbour(depth, 1, 1, 10.0)
+
+
 def test_flying_pixels_start_no_voxels() -> None:
     # Every other pixel of every other row in a patch sees 30 mm in front of the plane, as flying
     # pixels between an edge and the background do: no neighbour shares its depth. Together they

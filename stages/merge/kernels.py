@@ -285,10 +285,11 @@ def _density_weight(
 @nb.njit(cache=True, inline="always")
 def _has_depth_neighbour(depth: np.ndarray, v: int, u: int, tolerance: float) -> bool:
     """Whether one of the 8 pixels around (v, u) sees a depth within ``tolerance`` (counts) of its own."""
-    d = depth[v, u]
+    d = float(depth[v, u])  # in float: a difference of uint16 counts would wrap around
     for y in range(max(v - 1, 0), min(v + 2, depth.shape[0])):
         for x in range(max(u - 1, 0), min(u + 2, depth.shape[1])):
-            if (y != v or x != u) and depth[y, x] > 0 and abs(depth[y, x] - d) <= tolerance:
+            other = float(depth[y, x])
+            if (y != v or x != u) and other > 0 and abs(other - d) <= tolerance:
                 return True
     return False
 
