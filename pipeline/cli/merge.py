@@ -65,8 +65,8 @@ def settings_from(opts: dict[str, Any]) -> MergeSettings:
     "--free-space",
     "free_space_m",
     type=float,
-    help="Leave out a voxel that most views see through, or see a surface before, by more than this "
-    "in m (ray-rule voxels; every voxel once the scan's noise is above r) [0.003].",
+    help="Leave out a voxel that most of its views see through, or see a surface before, by more "
+    "than this in m [0.003].",
 )
 @click.option("--height", "height_m", type=float, help="Cylinder height h in m [0.020].")
 @click.option("--buffer", "buffer_s", type=float, help="Round (live buffer) length in s [5].")

@@ -821,8 +821,8 @@ class CylinderMerge:
         background decide. Every voxel is judged, whichever rule gates it: at sigma = 5 mm noise
         leaves point-rule voxels off the surface too (in a bore, beside a ring), and at any noise
         flying pixels leave voxels in free space. At D415 noise it also fails true edges whose
-        centroid lies within a pixel of the drop, so that its pixel sees the background (135 of
-        66,046 voxels on part A, all within 0.06 mm of the surface).
+        centroid lies within a pixel of the drop, so that its pixel sees the background (133 of
+        66,085 voxels on part A, all within 0.06 mm of the surface).
         """
         sums = self.sums[:v]
         views = sums[:, k.RESIDUAL_COLUMN]
