@@ -441,8 +441,7 @@ def test_a_voxel_the_cameras_see_through_is_left_out(
 ) -> None:
     # A 40 mm patch 15 mm above the plane in the first round, gone after it: its voxels keep their
     # points (the plane's are beyond h / 2 of them), but every later view sees the plane through them.
-    # A patch seen with little noise gives voxels that keep the point rule: in a scan this noisy the
-    # test judges them too.
+    # A patch seen with little noise gives voxels that keep the point rule: the test judges them too.
     frames = plane_frames(45, PAPER_SIGMA, seed=5)
     rng = np.random.default_rng(6)
     for frame in frames[:15]:

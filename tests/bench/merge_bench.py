@@ -129,6 +129,7 @@ def accuracy_rows(frames: int, kept: list[dict[str, Any]] | None = None) -> list
     from cellscan.stages.merge.source import read_camera
 
     rows = []
+    kept_rows = {(r["scene"], r["noise"], r["method"], r["frames"]): r for r in kept or ()}
     for scene, noise in ACCURACY_SCANS:
         ws = scan(scene, noise, 848, 480, frames)
         recording = ws.with_suffix("")
@@ -141,13 +142,9 @@ def accuracy_rows(frames: int, kept: list[dict[str, Any]] | None = None) -> list
             surface, poses, camera, 0.30, 0.45, samples=1_000_000, stride=10
         )
         for method in METHODS:
-            old = [
-                r
-                for r in kept or ()
-                if (r["scene"], r["noise"], r["method"], r["frames"]) == (scene, noise, method, frames)
-            ]
+            old = kept_rows.get((scene, noise, method, frames))
             if old and method not in CYLINDER_VARIANTS:
-                rows.append(old[0])
+                rows.append(old)
                 continue
             cloud, seconds = merged(ws, method, noise)
             acc = evaluate.accuracy_in_range(cloud.points, surface, poses, camera, 0.30, 0.45)
