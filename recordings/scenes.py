@@ -3,8 +3,10 @@
 Every scene is a triangle mesh in its own part frame: metres, z up, the origin at the centre of the bottom
 face (the face that rests on the table, whose top is z = 0 in that frame). :func:`generate` builds a scene
 from code (open3d primitives plus extruded outlines and height fields; deterministic), and the shipped
-binary STL files in ``recordings/data/scenes/<name>.stl`` are exactly what :func:`write_all` writes, so
-:func:`load` gives the same mesh without rebuilding it. Regenerate them after changing a scene with::
+binary STL files in ``recordings/data/scenes/<name>.stl`` are what :func:`write_all` writes, so :func:`load`
+gives the same mesh without rebuilding it (on another CPU qhull may cut a flat cap's co-circular points
+into other triangles of the same surface; the shipped files, not a rebuild, feed every simulation).
+Regenerate them after changing a scene with::
 
     .venv/bin/python -c "from cellscan.recordings.scenes import write_all, scene_path; \\
         write_all(scene_path('table').parent)"

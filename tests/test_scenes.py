@@ -141,10 +141,67 @@ def test_place_moves_a_copy() -> None:
     np.testing.assert_allclose(np.asarray(placed.vertices), expected, atol=1e-12)
 
 
-def test_write_all_reproduces_the_shipped_files(tmp_path: Path) -> None:
+STL_FACET = np.dtype([("normal", "<f4", 3), ("corners", "<f4", (3, 3)), ("attribute", "<u2")])
+SAMPLE_WEIGHTS = np.array([[2.0, 2.0, 2.0], [4.0, 1.0, 1.0], [1.0, 4.0, 1.0], [1.0, 1.0, 4.0]]) / 6.0
+
+
+def stl_facets(path: Path) -> np.ndarray:
+    return np.frombuffer(path.read_bytes(), dtype=STL_FACET, offset=84)
+
+
+def only_in(one: np.ndarray, other: np.ndarray) -> np.ndarray:
+    """The corners (float64) of the facets of ``one`` that ``other`` lacks, whatever their corner order."""
+
+    def keys(facets: np.ndarray) -> list[bytes]:
+        return [
+            np.sort(c.view(np.uint32).reshape(3, 3).view("V12"), axis=0).tobytes() for c in facets["corners"]
+        ]
+
+    lacking = set(keys(one)) - set(keys(other))
+    mask = np.array([key in lacking for key in keys(one)], dtype=bool)
+    corners: np.ndarray = one["corners"][mask].astype(np.float64)
+    return corners
+
+
+def covered(points: np.ndarray, triangles: np.ndarray, tolerance: float = 1e-9) -> np.ndarray:
+    """Whether each point lies in one of the triangles (float64 barycentric test)."""
+    a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
+    normal = np.cross(b - a, c - a)
+    area2 = np.einsum("td,td->t", normal, normal)
+    inside = np.zeros(len(points), dtype=bool)
+    for i, p in enumerate(points):
+        off_plane = np.abs(np.einsum("td,td->t", p - a, normal)) / np.sqrt(area2)
+        u = np.einsum("td,td->t", np.cross(c - b, p - b), normal) / area2
+        v = np.einsum("td,td->t", np.cross(a - c, p - c), normal) / area2
+        inside[i] = bool(
+            np.any((off_plane < tolerance) & (u > -tolerance) & (v > -tolerance) & (u + v < 1 + tolerance))
+        )
+    return inside
+
+
+def test_write_all_reproduces_the_shipped_surfaces(tmp_path: Path) -> None:
+    # Byte equality is too strict: qhull may cut a flat cap's co-circular points into other triangles
+    # on another CPU (last-bit differences in sin and cos). The surface must be the same: as many
+    # facets, the same corners, and every facet one mesh alone has inside the other's.
     scenes.write_all(tmp_path / "out")
     for name in scenes.SCENES:
-        assert (tmp_path / "out" / f"{name}.stl").read_bytes() == scenes.scene_path(name).read_bytes()
+        written, shipped = stl_facets(tmp_path / "out" / f"{name}.stl"), stl_facets(scenes.scene_path(name))
+        assert len(written) == len(shipped), name
+        corners = [np.unique(f["corners"].reshape(-1, 3), axis=0) for f in (written, shipped)]
+        np.testing.assert_array_equal(corners[0], corners[1], err_msg=name)
+        for one, other in ((written, shipped), (shipped, written)):
+            samples = np.einsum("sk,fkd->fsd", SAMPLE_WEIGHTS, only_in(one, other)).reshape(-1, 3)
+            assert covered(samples, only_in(other, one)).all(), name
+
+
+def test_the_surface_check_sees_a_moved_facet() -> None:
+    shipped = stl_facets(scenes.scene_path("plate"))
+    moved = shipped.copy()
+    moved["corners"][0] += 1e-5 * moved["normal"][0]
+    samples = np.einsum("sk,fkd->fsd", SAMPLE_WEIGHTS, only_in(moved, shipped)).reshape(-1, 3)
+    assert len(samples) == 4
+    assert not covered(samples, only_in(shipped, moved)).any()
+    assert covered(samples, moved["corners"].astype(np.float64)).all()
 
 
 def test_unknown_scene_raises_one_line_error() -> None:
