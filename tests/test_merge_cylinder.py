@@ -455,6 +455,34 @@ def test_a_voxel_the_cameras_see_through_is_left_out(
     assert (cloud.counts["voxels_seen_through"] > 150) != kept
 
 
+@pytest.mark.parametrize(
+    ("facing", "depth_m", "views", "beyond", "before"),
+    [
+        (True, 0.35, 1, 0, 0),  # the surface is where the voxel is
+        (True, 0.40, 1, 1, 0),  # the camera sees 50 mm past it
+        (True, 0.345, 1, 0, 1),  # a surface 5 mm in front of it
+        (True, 0.30, 0, 0, 0),  # hidden by one 50 mm in front: no evidence
+        (False, 0.40, 1, 1, 0),  # from behind its plane, the camera still sees past it
+        (False, 0.345, 0, 0, 0),  # from behind, a surface in front says nothing
+    ],
+)
+def test_a_view_of_a_voxel_counts_for_the_free_space_test(
+    facing: bool, depth_m: float, views: int, beyond: int, before: int
+) -> None:
+    # A voxel on the optical axis 0.35 m from the camera. A flying pixel's voxel has a normal across
+    # the rays that saw it, so half the views come from behind its plane: those that see through
+    # it still tell it is in free space (a solid's surface, seen from behind, is hidden by the solid).
+    merger = CylinderMerge(CAMERA, CylinderSettings())
+    gate = np.zeros((1, merger.gate.shape[1]))
+    gate[0, :6] = (0.0, 0.0, 0.0, 0.0, 0.0, 1.0 if facing else -1.0)
+    acc = np.zeros((1, merger.sums.shape[1]))
+    depth = np.full((CAMERA.height, CAMERA.width), depth_m, np.float32)
+    args = (merger.limits, 0.01, 0.003, gate, np.ones(1, bool), acc)
+    kernels.seen_through(depth, 1.0, merger.rays, np.ascontiguousarray(DOWN, np.float64), *args)
+    column = kernels.RESIDUAL_COLUMN
+    assert acc[0, column : column + 3].tolist() == [views, beyond, before]
+
+
 @pytest.mark.parametrize("dtype", [np.uint16, np.float32])
 def test_a_pixel_has_a_depth_neighbour_nearer_or_farther(dtype: type) -> None:
     # In uint16 counts a neighbour 3 counts nearer must not wrap around to a difference of 2^64 - 3.

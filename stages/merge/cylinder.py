@@ -108,8 +108,9 @@ class CylinderSettings:
             own 2 mm rather than the paper's 1 mm: at sigma = 5 mm four times the rays, half the noise).
         free_space_m: A voxel is left out of the cloud when most of the views of its centroid (more
             than half, at least MIN_RESIDUAL_VIEWS) see a surface more than this behind it or in
-            front of it, in depth (views from behind its plane, or where a surface more than h / 2 in
-            front hides it, left out), each taken at the end of its round with the centroid that
+            front of it, in depth (views where a surface more than h / 2 in front hides it left out,
+            and those from behind its plane unless they see past it), each taken at the end of its
+            round with the centroid that
             round gave. The cameras see through it, or a surface lies before it: at sigma = 5 mm
             edges, bores and small features leave voxels with wrong normals up to h / 2 off the
             surface, and flying pixels voxels in free space (``_seen_through``).
@@ -821,8 +822,9 @@ class CylinderMerge:
         background decide. Every voxel is judged, whichever rule gates it: at sigma = 5 mm noise
         leaves point-rule voxels off the surface too (in a bore, beside a ring), and at any noise
         flying pixels leave voxels in free space. At D415 noise it also fails true edges whose
-        centroid lies within a pixel of the drop, so that its pixel sees the background (133 of
-        66,085 voxels on part A, all within 0.06 mm of the surface).
+        centroid lies within a pixel of the drop, so that its pixel sees the background (206 of
+        66,085 voxels on part A, all within 0.11 mm of the surface, 73 of them through views from
+        behind their plane).
         """
         sums = self.sums[:v]
         views = sums[:, k.RESIDUAL_COLUMN]

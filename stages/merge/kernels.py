@@ -1097,9 +1097,11 @@ def seen_through(
 
     Each active voxel in range is projected into the image; its row counts the view in
     RESIDUAL_COLUMN, and in the next two whether its pixel sees a surface more than ``free_space``
-    behind the centroid (in depth), or more than that in front of it. A view from behind the voxel's
-    plane, or where a surface more than h / 2 in front of the centroid hides it, says nothing and is
-    left out.
+    behind the centroid (in depth), or more than that in front of it. A view where a surface more
+    than h / 2 in front of the centroid hides it says nothing and is left out; so does one from
+    behind the voxel's plane, unless it sees past the centroid: a solid's surface seen from behind is
+    hidden by the solid, and a flying pixel's voxel, whose normal lies across the rays that made it,
+    is seen from behind by half its views.
     """
     height, width = depth.shape
     fx, fy, cx, cy = limits[12], limits[13], limits[14], limits[15]
@@ -1128,7 +1130,10 @@ def seen_through(
         w1 = pose[1, 0] * a + pose[1, 1] * b + pose[1, 2]
         w2 = pose[2, 0] * a + pose[2, 1] * b + pose[2, 2]
         if w0 * gate[j, 3] + w1 * gate[j, 4] + w2 * gate[j, 5] >= 0.0:
-            continue  # the camera is behind the voxel's plane: it cannot see it
+            if z - zc > free_space:  # the camera is behind the voxel's plane and sees past it
+                acc[j, RESIDUAL_COLUMN] += 1.0
+                acc[j, RESIDUAL_COLUMN + 1] += 1.0
+            continue
         acc[j, RESIDUAL_COLUMN] += 1.0
         if z - zc > free_space:
             acc[j, RESIDUAL_COLUMN + 1] += 1.0
