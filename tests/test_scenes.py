@@ -149,6 +149,12 @@ def stl_facets(path: Path) -> np.ndarray:
     return np.frombuffer(path.read_bytes(), dtype=STL_FACET, offset=84)
 
 
+def samples_on(corners: np.ndarray) -> np.ndarray:
+    """Four points inside each triangle: its centroid and one towards each corner."""
+    points: np.ndarray = np.einsum("sk,fkd->fsd", SAMPLE_WEIGHTS, corners).reshape(-1, 3)
+    return points
+
+
 def only_in(one: np.ndarray, other: np.ndarray) -> np.ndarray:
     """The corners (float64) of the facets of ``one`` that ``other`` lacks, whatever their corner order."""
 
@@ -190,15 +196,14 @@ def test_write_all_reproduces_the_shipped_surfaces(tmp_path: Path) -> None:
         corners = [np.unique(f["corners"].reshape(-1, 3), axis=0) for f in (written, shipped)]
         np.testing.assert_array_equal(corners[0], corners[1], err_msg=name)
         for one, other in ((written, shipped), (shipped, written)):
-            samples = np.einsum("sk,fkd->fsd", SAMPLE_WEIGHTS, only_in(one, other)).reshape(-1, 3)
-            assert covered(samples, only_in(other, one)).all(), name
+            assert covered(samples_on(only_in(one, other)), only_in(other, one)).all(), name
 
 
 def test_the_surface_check_sees_a_moved_facet() -> None:
     shipped = stl_facets(scenes.scene_path("plate"))
     moved = shipped.copy()
     moved["corners"][0] += 1e-5 * moved["normal"][0]
-    samples = np.einsum("sk,fkd->fsd", SAMPLE_WEIGHTS, only_in(moved, shipped)).reshape(-1, 3)
+    samples = samples_on(only_in(moved, shipped))
     assert len(samples) == 4
     assert not covered(samples, only_in(shipped, moved)).any()
     assert covered(samples, moved["corners"].astype(np.float64)).all()

@@ -110,10 +110,10 @@ class CylinderSettings:
             than half, at least MIN_RESIDUAL_VIEWS) see a surface more than this behind it or in
             front of it, in depth (views where a surface more than h / 2 in front hides it left out,
             and those from behind its plane unless they see past it), each taken at the end of its
-            round with the centroid that
-            round gave. The cameras see through it, or a surface lies before it: at sigma = 5 mm
-            edges, bores and small features leave voxels with wrong normals up to h / 2 off the
-            surface, and flying pixels voxels in free space (``_seen_through``).
+            round with the centroid that round gave. The cameras see through it, or a surface lies
+            before it: at sigma = 5 mm edges, bores and small features leave voxels with wrong
+            normals up to h / 2 off the surface, and flying pixels voxels in free space
+            (``_seen_through``).
         height_m: Cylinder height h (paper: 3 sigma + 5 mm = 20 mm).
         buffer_s: Length of a round (live buffer), seconds of frame stamps.
         min_points: Points within the strict range and box a voxel needs in a round to be initialised.

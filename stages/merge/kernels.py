@@ -1129,13 +1129,11 @@ def seen_through(
         w0 = pose[0, 0] * a + pose[0, 1] * b + pose[0, 2]
         w1 = pose[1, 0] * a + pose[1, 1] * b + pose[1, 2]
         w2 = pose[2, 0] * a + pose[2, 1] * b + pose[2, 2]
-        if w0 * gate[j, 3] + w1 * gate[j, 4] + w2 * gate[j, 5] >= 0.0:
-            if z - zc > free_space:  # the camera is behind the voxel's plane and sees past it
-                acc[j, RESIDUAL_COLUMN] += 1.0
-                acc[j, RESIDUAL_COLUMN + 1] += 1.0
-            continue
+        beyond = z - zc > free_space
+        if not beyond and w0 * gate[j, 3] + w1 * gate[j, 4] + w2 * gate[j, 5] >= 0.0:
+            continue  # from behind the voxel's plane only seeing past it tells anything
         acc[j, RESIDUAL_COLUMN] += 1.0
-        if z - zc > free_space:
+        if beyond:
             acc[j, RESIDUAL_COLUMN + 1] += 1.0
         elif z - zc < -free_space:
             acc[j, RESIDUAL_COLUMN + 2] += 1.0
