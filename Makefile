@@ -80,7 +80,7 @@ scans: setup
 
 ## scenes: regenerate the shipped scene STLs from code (review the diff)
 scenes: setup
-	$(BIN)/python -c "from cellscan.recordings.scenes import write_all, scene_path; write_all(scene_path('table').parent)"
+	$(BIN)/python -c "from cellscan.recordings.sim.scenes import write_all, scene_path; write_all(scene_path('table').parent)"
 
 ## demo: write the built-in demo recording, then run every stage that exists on it
 demo: setup

@@ -35,7 +35,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from cellscan.pipeline.errors import ConfigError
-from cellscan.recordings.topics import TopicOverrides
+from cellscan.recordings.formats.topics import TopicOverrides
 from cellscan.stages.ingest import IngestSettings
 
 KNOWN: dict[str, set[str]] = {

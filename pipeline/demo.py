@@ -16,13 +16,14 @@ import open3d as o3d
 import pyarrow.parquet as pq
 
 from cellscan.pipeline.runner import StageRun, run_stage
-from cellscan.recordings.camera import CameraIntrinsics
-from cellscan.recordings.scenes import scene_path
+from cellscan.recordings.geometry import surface
+from cellscan.recordings.geometry.ply import read_ply
+from cellscan.recordings.models.camera import CameraIntrinsics
 from cellscan.recordings.sim.scan import SimScanSpec, simulate_capture
+from cellscan.recordings.sim.scenes import scene_path
 from cellscan.recordings.sim.truth import read_truth_poses, truth_dir
 from cellscan.stages.ingest import IngestSettings, read_depth
-from cellscan.stages.merge import MergeSettings, evaluate
-from cellscan.stages.merge.ply import read_ply
+from cellscan.stages.merge import MergeSettings
 from cellscan.stages.report import ReportSettings
 
 POINTS_PER_FRAME = 4000  # the check samples points: distances to a mesh are costly, statistics need few
@@ -72,7 +73,7 @@ def run_demo(ws: Path, spec: SimScanSpec, max_frames: int | None) -> DemoResult:
 
 def mesh_distances(points: np.ndarray, scene: Path) -> np.ndarray:
     """Unsigned distance (m) of points to a mesh (exact point-to-triangle)."""
-    return evaluate.surface_distances(points, o3d.io.read_triangle_mesh(scene))
+    return surface.surface_distances(points, o3d.io.read_triangle_mesh(scene))
 
 
 def cloud_accuracy(cloud: Path, scene: Path) -> dict[str, float]:

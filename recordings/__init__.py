@@ -1,1 +1,1 @@
-"""Recordings: formats, readers, writers, drivers and the simulator."""
+"""Recordings layer: formats, robot and camera models, geometry, drivers and capture, the simulated cell."""

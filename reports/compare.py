@@ -14,15 +14,15 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 
-from cellscan.reports.figures import colour_bar_svg, views_svg
+from cellscan.reports.errors import CompareError
+from cellscan.reports.figures import colour_bar_svg, colours, views_svg
 from cellscan.reports.html import CSS
-from cellscan.stages.report.deviation import ReportError, colours
 
 
 def _run(ws: Path) -> dict[str, Any]:
     summary_path = ws / "report" / "summary.json"
     if not summary_path.is_file():
-        raise ReportError(f"{summary_path}: missing; run `cellscan report` into {ws} first")
+        raise CompareError(f"{summary_path}: missing; run `cellscan report` into {ws} first")
     summary = json.loads(summary_path.read_text())
     merge = ws / "merge" / "manifest.json"
     method = json.loads(merge.read_text())["parameters"].get("method", "?") if merge.is_file() else "?"
@@ -45,7 +45,7 @@ def compare(workspaces: list[Path], out: Path) -> Path:
     """Write ``out/compare.html`` for the given workspaces (each with a report); return its path.
 
     Raises:
-        ReportError: A workspace has no report.
+        CompareError: A workspace has no report.
     """
     runs = [_run(ws) for ws in workspaces]
     limit_m = max(2 * r["summary"]["tolerance_mm"] for r in runs) / 1e3  # one colour scale for all

@@ -192,3 +192,12 @@ def views_svg(points: np.ndarray, rgb: np.ndarray, limit: int = 6000) -> str:
             f'<text x="14" y="{w + 26}">{bar:g} mm — {name}</text></svg>'
         )
     return "".join(panels)
+
+
+def colours(deviation: np.ndarray, limit_m: float) -> np.ndarray:
+    """A diverging blue-white-red colour map of signed deviations over [-limit, +limit], uint8 RGB."""
+    t = np.clip(deviation / limit_m, -1.0, 1.0)
+    white = np.array([255.0, 255.0, 255.0])
+    blue, red = np.array([33.0, 102.0, 172.0]), np.array([178.0, 24.0, 43.0])
+    out = np.where(t[:, None] < 0, white + (blue - white) * -t[:, None], white + (red - white) * t[:, None])
+    return np.asarray(np.rint(out), dtype=np.uint8)

@@ -7,19 +7,25 @@ from __future__ import annotations
 
 import heapq
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from rosbags.typesys import get_types_from_msg
 from scipy.spatial.transform import Rotation
 
-from cellscan.recordings.writer import RecordingWriter
+from cellscan.recordings.formats.writer import RecordingWriter
+
+TESTS = Path(__file__).resolve().parent
+ROOT = TESTS.parent
+DATA = TESTS / "data"
+"""Small recordings shipped with the tests (``tests/data/``)."""
 
 if TYPE_CHECKING:
     from collections.abc import Iterator, Sequence
     from pathlib import Path
 
-    from cellscan.recordings.writer import Compression, Format
+    from cellscan.recordings.formats.writer import Compression, Format
 
 JOINT_NAMES = tuple(f"joint_{i}" for i in range(1, 7))
 FIRST_STAMP_NS = 1_700_000_000 * 10**9

@@ -135,8 +135,8 @@ def regenerate() -> None:
 def testdata() -> None:
     """Rewrite the small recordings in tests/data (fixed seed)."""
     from cellscan.recordings.sim.scan import SimScanSpec, simulate_capture
+    from cellscan.recordings.sim.synthetic import PlaneScanSpec, write_plane_scan
     from cellscan.recordings.sim.truth import truth_dir
-    from cellscan.recordings.synthetic import PlaneScanSpec, write_plane_scan
 
     spec = PlaneScanSpec(frames=6, width=32, height=18, joint_rate_hz=90.0, seed=7)
     for name, fmt in RECORDINGS.items():

@@ -12,15 +12,15 @@ import numpy as np
 from cellscan.pipeline.cli.options import echo, library_errors, progress_bar, warn
 from cellscan.pipeline.config import parse_transform
 from cellscan.pipeline.errors import ConfigError
-from cellscan.recordings.capture import CaptureSettings, CaptureStats, capture
 from cellscan.recordings.drivers.base import CameraDriver, RobotDriver
-from cellscan.recordings.robot import RobotModel
-from cellscan.recordings.scenes import SCENES
+from cellscan.recordings.drivers.capture import CaptureSettings, CaptureStats, capture
+from cellscan.recordings.formats.writer import Format, RecordingWriter
+from cellscan.recordings.models.robot import RobotModel
+from cellscan.recordings.models.trajectory import JointTrajectory
 from cellscan.recordings.sim.cell import KinematicErrors
 from cellscan.recordings.sim.depth_camera import DepthNoiseModel
 from cellscan.recordings.sim.scan import SimScanSpec, simulate_capture
-from cellscan.recordings.trajectory import JointTrajectory
-from cellscan.recordings.writer import Format, RecordingWriter
+from cellscan.recordings.sim.scenes import SCENES
 
 Source = Literal["sim", "replay", "realsense", "abb"]
 

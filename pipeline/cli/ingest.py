@@ -20,7 +20,7 @@ from cellscan.pipeline.cli.options import (
 )
 from cellscan.pipeline.config import CellConfig, load_config, parse_transform
 from cellscan.pipeline.runner import StageRun, run_stage
-from cellscan.recordings.topics import TopicOverrides
+from cellscan.recordings.formats.topics import TopicOverrides
 from cellscan.stages.ingest import IngestSettings
 
 

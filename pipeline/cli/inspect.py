@@ -10,9 +10,9 @@ from typing import Any
 import click
 
 from cellscan.pipeline.cli.options import library_errors, recording_argument
-from cellscan.recordings.errors import RecordingContentError
-from cellscan.recordings.reader import Recording, open_recording
-from cellscan.recordings.topics import TopicOverrides, choose_topics
+from cellscan.recordings.formats.errors import RecordingContentError
+from cellscan.recordings.formats.reader import Recording, open_recording
+from cellscan.recordings.formats.topics import TopicOverrides, choose_topics
 
 EPOCH_2000_NS = 946_684_800 * 10**9  # stamps before this are a device clock, not wall time
 

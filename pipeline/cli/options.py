@@ -14,10 +14,11 @@ import click
 
 from cellscan.pipeline.errors import PipelineError
 from cellscan.recordings.errors import RecordingError
+from cellscan.reports.errors import ReportsError
 from cellscan.stages.errors import StageError
 
 F = TypeVar("F", bound=Callable[..., Any])
-LIBRARY_ERRORS = (PipelineError, RecordingError, StageError)
+LIBRARY_ERRORS = (PipelineError, RecordingError, ReportsError, StageError)
 
 workspace_option = click.option(
     "-o",

@@ -7,7 +7,7 @@ axis angles; the driver answers each packet with the joint target due at that mo
 loop is paced by the robot. The RAPID side must run ``EGMActJoint``/``EGMRunJoint`` (see the README).
 
 Units: ABB reports and takes axis angles in **degrees**, in the controller's axis convention. The
-ROS-Industrial IRB 2600 URDF that :class:`~cellscan.recordings.robot.RobotModel` loads uses the same zero
+ROS-Industrial IRB 2600 URDF that ``RobotModel`` loads uses the same zero
 and positive direction per axis (ROS-Industrial's ``abb_driver`` converts with a plain deg-rad scale for
 this serial-link arm), so the conversion here is ``rad = deg * pi / 180`` and nothing else.
 
@@ -35,8 +35,8 @@ import numpy.typing as npt
 
 from cellscan.recordings.drivers.base import JointSample, RobotDriver
 from cellscan.recordings.drivers.errors import DriverError, import_extra
-from cellscan.recordings.robot import JointLimit, RobotModel
-from cellscan.recordings.trajectory import JointTrajectory
+from cellscan.recordings.models.robot import JointLimit, RobotModel
+from cellscan.recordings.models.trajectory import JointTrajectory
 
 IRB2600_JOINTS: tuple[str, ...] = ("joint_1", "joint_2", "joint_3", "joint_4", "joint_5", "joint_6")
 """Joint names of the IRB 2600 model (controller axes 1-6, in order)."""

@@ -15,8 +15,8 @@ from types import TracebackType
 
 import numpy as np
 
-from cellscan.recordings.camera import CameraIntrinsics
-from cellscan.recordings.trajectory import JointTrajectory
+from cellscan.recordings.models.camera import CameraIntrinsics
+from cellscan.recordings.models.trajectory import JointTrajectory
 
 
 @dataclass(frozen=True)

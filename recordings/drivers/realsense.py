@@ -27,10 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from cellscan.recordings.camera import CameraIntrinsics
 from cellscan.recordings.drivers.base import CameraDriver, DepthFrame
 from cellscan.recordings.drivers.errors import DriverError, import_extra
-from cellscan.recordings.errors import RecordingContentError
+from cellscan.recordings.formats.errors import RecordingContentError
+from cellscan.recordings.models.camera import CameraIntrinsics
 
 FRAME_ID = "camera_depth_optical_frame"
 """Optical frame of the depth stream (the name realsense-ros uses)."""

@@ -17,14 +17,14 @@ from typing import Literal
 
 import numpy as np
 
-from cellscan.recordings.camera import CameraIntrinsics
-from cellscan.recordings.depth import decode_depth, default_depth_scale
 from cellscan.recordings.drivers.base import CameraDriver, DepthFrame, JointSample, RobotDriver
-from cellscan.recordings.errors import RecordingContentError
-from cellscan.recordings.reader import open_recording
-from cellscan.recordings.stamps import stamp_ns
-from cellscan.recordings.topics import TopicOverrides, choose_topics
-from cellscan.recordings.trajectory import JointTrajectory
+from cellscan.recordings.formats.depth import decode_depth, default_depth_scale
+from cellscan.recordings.formats.errors import RecordingContentError
+from cellscan.recordings.formats.reader import open_recording
+from cellscan.recordings.formats.stamps import stamp_ns
+from cellscan.recordings.formats.topics import TopicOverrides, choose_topics
+from cellscan.recordings.models.camera import CameraIntrinsics
+from cellscan.recordings.models.trajectory import JointTrajectory
 
 ReplayPace = Literal["recorded", "fast"]
 

@@ -1,1 +1,1 @@
-"""The simulated cell: a depth camera (and later the robot and parts) for closed-loop tests."""
+"""The simulated cell: the robot, a simulated D415, the scenes, scripted trajectories and ground truth."""

@@ -23,12 +23,12 @@ from typing import Any, Literal
 
 import numpy as np
 
-from cellscan.recordings.camera import CameraIntrinsics
 from cellscan.recordings.drivers.base import CameraDriver, DepthFrame, JointSample, RobotDriver
-from cellscan.recordings.errors import RecordingContentError
-from cellscan.recordings.robot import RobotModel
+from cellscan.recordings.formats.errors import RecordingContentError
+from cellscan.recordings.models.camera import CameraIntrinsics
+from cellscan.recordings.models.robot import RobotModel
+from cellscan.recordings.models.trajectory import JointTrajectory
 from cellscan.recordings.sim.depth_camera import DepthNoiseModel, SimulatedDepthCamera
-from cellscan.recordings.trajectory import JointTrajectory
 
 Pace = Literal["fast", "realtime"]
 

@@ -38,7 +38,7 @@ from typing import Any, Literal
 import numpy as np
 import open3d as o3d
 
-from cellscan.recordings.camera import CameraIntrinsics
+from cellscan.recordings.models.camera import CameraIntrinsics
 
 NoiseKind = Literal["d415", "fixed", "none"]
 PresetName = Literal["d415", "paper", "exact"]

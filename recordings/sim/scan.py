@@ -10,16 +10,16 @@ from typing import Literal
 import numpy as np
 import open3d as o3d
 
-from cellscan.recordings import scenes, scripted
-from cellscan.recordings.camera import CameraIntrinsics
-from cellscan.recordings.capture import CaptureSettings, CaptureStats, capture
-from cellscan.recordings.robot import RobotModel
+from cellscan.recordings.drivers.capture import CaptureSettings, CaptureStats, capture
+from cellscan.recordings.formats.writer import Format, RecordingWriter
+from cellscan.recordings.models.camera import CameraIntrinsics
+from cellscan.recordings.models.robot import RobotModel
+from cellscan.recordings.models.trajectory import JointTrajectory
+from cellscan.recordings.sim import scenes, scripted
 from cellscan.recordings.sim.cell import KinematicErrors, Pace, make_cell
 from cellscan.recordings.sim.depth_camera import DepthNoiseModel
+from cellscan.recordings.sim.synthetic import OPTICAL_FRAME
 from cellscan.recordings.sim.truth import write_truth
-from cellscan.recordings.synthetic import OPTICAL_FRAME
-from cellscan.recordings.trajectory import JointTrajectory
-from cellscan.recordings.writer import Format, RecordingWriter
 
 Kind = Literal["arc", "raster", "calibration"]
 # D415 depth intrinsics of the two recommended modes (facts.md); other sizes scale from 848x480.
@@ -37,7 +37,7 @@ class SimScanSpec:
     """What to simulate.
 
     Attributes:
-        scene: Scene name (:data:`cellscan.recordings.scenes.SCENES`); parts sit on the table.
+        scene: Scene name (:data:`cellscan.recordings.sim.scenes.SCENES`); parts sit on the table.
         kind: Scripted trajectory: an arc or raster over the part, or calibration stops over the table.
         width: Depth image width.
         height: Depth image height.

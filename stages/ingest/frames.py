@@ -10,8 +10,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from cellscan.recordings.depth import valid_pixels
-from cellscan.stages.errors import IngestError
+from cellscan.recordings.formats.depth import valid_pixels
+from cellscan.stages.ingest.errors import IngestError
 
 FRAMES_SCHEMA = pa.schema(
     [

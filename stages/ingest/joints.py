@@ -7,9 +7,9 @@ from typing import Any
 
 import numpy as np
 
-from cellscan.recordings.robot import RobotModel
-from cellscan.recordings.stamps import stamp_ns
-from cellscan.stages.errors import IngestError
+from cellscan.recordings.formats.stamps import stamp_ns
+from cellscan.recordings.models.robot import RobotModel
+from cellscan.stages.ingest.errors import IngestError
 
 
 @dataclass

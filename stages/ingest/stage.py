@@ -17,15 +17,15 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from cellscan.recordings.camera import CameraIntrinsics
-from cellscan.recordings.depth import decode_depth, default_depth_scale
 from cellscan.recordings.errors import RecordingError
-from cellscan.recordings.reader import Recording, open_recording
-from cellscan.recordings.robot import RobotModel
-from cellscan.recordings.stamps import stamp_ns
-from cellscan.recordings.tf import TransformTree
-from cellscan.recordings.topics import TopicChoice, TopicOverrides, choose_topics
-from cellscan.stages.errors import IngestError
+from cellscan.recordings.formats.depth import decode_depth, default_depth_scale
+from cellscan.recordings.formats.reader import Recording, open_recording
+from cellscan.recordings.formats.stamps import stamp_ns
+from cellscan.recordings.formats.tf import TransformTree
+from cellscan.recordings.formats.topics import TopicChoice, TopicOverrides, choose_topics
+from cellscan.recordings.models.camera import CameraIntrinsics
+from cellscan.recordings.models.robot import RobotModel
+from cellscan.stages.ingest.errors import IngestError
 from cellscan.stages.ingest.frames import FrameWriter
 from cellscan.stages.ingest.joints import JointSamples, interpolate
 

@@ -26,8 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from cellscan.recordings.camera import CameraIntrinsics
-from cellscan.stages.merge.source import MergeError, PosedFrame
+from cellscan.recordings.models.camera import CameraIntrinsics
+from cellscan.stages.merge.errors import MergeError
+from cellscan.stages.merge.source import PosedFrame
 
 o3c = o3d.core
 

@@ -60,9 +60,10 @@ from typing import Any, Literal, NamedTuple, TypeVar
 import numpy as np
 from scipy.spatial import cKDTree
 
-from cellscan.recordings.camera import CameraIntrinsics
+from cellscan.recordings.models.camera import CameraIntrinsics
 from cellscan.stages.merge import kernels as k
-from cellscan.stages.merge.source import MergeError, PosedFrame
+from cellscan.stages.merge.errors import MergeError
+from cellscan.stages.merge.source import PosedFrame
 
 STAT_COLUMNS = 14
 # count, then weighted: weight, offsets (3), along the normal, its square; then the free-space test's

@@ -13,14 +13,15 @@ from pathlib import Path
 
 import numpy as np
 
-from cellscan.recordings.capture import CaptureStats
 from cellscan.recordings.drivers.base import DepthFrame, JointSample
-from cellscan.recordings.reader import open_recording
-from cellscan.recordings.robot import RobotModel
-from cellscan.recordings.tf import TransformTree
-from cellscan.recordings.topics import TopicOverrides, choose_topics
+from cellscan.recordings.drivers.capture import CaptureStats
+from cellscan.recordings.formats.reader import open_recording
+from cellscan.recordings.formats.tf import TransformTree
+from cellscan.recordings.formats.topics import TopicOverrides, choose_topics
+from cellscan.recordings.models.robot import RobotModel
 from cellscan.stages.merge.cylinder import CylinderMerge, VoxelCloud
-from cellscan.stages.merge.source import MergeError, PosedFrame
+from cellscan.stages.merge.errors import MergeError
+from cellscan.stages.merge.source import PosedFrame
 
 MAX_WAITING = 64  # frames waiting for joint states; beyond this the joint stream has stalled
 HISTORY_NS = 2 * 10**9  # joint states kept behind the newest frame: the streams may lag each other
@@ -168,9 +169,9 @@ def follow(
     Raises:
         MergeError: No hand-eye is known (none given, none in /tf_static).
     """
-    from cellscan.recordings.capture import CaptureSettings, run_capture
+    from cellscan.recordings.drivers.capture import CaptureSettings, run_capture
     from cellscan.recordings.drivers.replay import ReplayCamera, ReplayClock, ReplayRobot
-    from cellscan.recordings.trajectory import JointTrajectory
+    from cellscan.recordings.models.trajectory import JointTrajectory
 
     robot_model, recorded_hand_eye = recording_statics(recording)
     hand_eye = flange_T_camera if flange_T_camera is not None else recorded_hand_eye

@@ -13,13 +13,9 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from cellscan.recordings.camera import CameraIntrinsics
-from cellscan.stages.errors import StageError
+from cellscan.recordings.models.camera import CameraIntrinsics
 from cellscan.stages.ingest import read_depth
-
-
-class MergeError(StageError):
-    """The inputs cannot be merged."""
+from cellscan.stages.merge.errors import MergeError
 
 
 @dataclass(frozen=True)

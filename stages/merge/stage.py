@@ -20,10 +20,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from cellscan.recordings.geometry.ply import write_ply
 from cellscan.stages.merge import kernels as k
 from cellscan.stages.merge.cylinder import CylinderMerge, CylinderSettings, VoxelCloud
-from cellscan.stages.merge.ply import write_ply
-from cellscan.stages.merge.source import MergeError, PosedFrame, ingest_frames, read_camera
+from cellscan.stages.merge.errors import MergeError
+from cellscan.stages.merge.source import PosedFrame, ingest_frames, read_camera
 
 T = TypeVar("T")
 Method = Literal["cylinder", "append", "append_range", "tsdf"]

@@ -14,14 +14,10 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from cellscan.stages.errors import StageError
-from cellscan.stages.merge.evaluate import Surface, sample_surface, signed_distances
+from cellscan.recordings.geometry.surface import Surface, sample_surface, signed_distances
+from cellscan.stages.report.errors import ReportError
 
 LOCAL_FIT_NEIGHBOURS = 6  # CloudCompare's C2C least-squares local model with KNN 6
-
-
-class ReportError(StageError):
-    """The reference or the cloud cannot be compared."""
 
 
 @dataclass
@@ -147,12 +143,3 @@ def reference_coverage(points: np.ndarray, reference: Reference, within_m: float
         samples = reference.points
     distance, _ = cKDTree(points).query(samples, k=1, distance_upper_bound=within_m)
     return float(np.mean(distance <= within_m))
-
-
-def colours(deviation: np.ndarray, limit_m: float) -> np.ndarray:
-    """A diverging blue-white-red colour map of signed deviations over [-limit, +limit], uint8 RGB."""
-    t = np.clip(deviation / limit_m, -1.0, 1.0)
-    white = np.array([255.0, 255.0, 255.0])
-    blue, red = np.array([33.0, 102.0, 172.0]), np.array([178.0, 24.0, 43.0])
-    out = np.where(t[:, None] < 0, white + (blue - white) * -t[:, None], white + (red - white) * t[:, None])
-    return np.asarray(np.rint(out), dtype=np.uint8)

@@ -16,17 +16,17 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from cellscan.recordings.geometry.ply import read_ply, write_ply
+from cellscan.reports.figures import colours
 from cellscan.reports.html import render_report
-from cellscan.stages.merge.ply import read_ply, write_ply
 from cellscan.stages.report.deviation import (
-    ReportError,
     best_fit,
-    colours,
     deviations,
     load_reference,
     reference_coverage,
     statistics,
 )
+from cellscan.stages.report.errors import ReportError
 
 OUTPUTS = ("deviation.parquet", "deviation.ply", "summary.json", "report.html")
 

@@ -28,8 +28,8 @@ BENCH_DIR = Path(__file__).resolve().parents[2] / "bench" / "work"
 
 def simulator_fps(width: int, height: int, frames: int) -> float:
     """Frames per second of SimulatedDepthCamera.capture on part A's scan poses."""
-    from cellscan.recordings import scripted
-    from cellscan.recordings.robot import RobotModel
+    from cellscan.recordings.models.robot import RobotModel
+    from cellscan.recordings.sim import scripted
     from cellscan.recordings.sim.depth_camera import DepthNoiseModel, SimulatedDepthCamera
     from cellscan.recordings.sim.scan import SimScanSpec, d415_intrinsics, scene_mesh
 
@@ -62,11 +62,11 @@ def source_recording(frames: int) -> Path:
 
 def replay_capture(source: Path, pace: str) -> dict[str, float]:
     """Re-record ``source`` through the replay drivers; return the capture counts."""
-    from cellscan.recordings.capture import CaptureSettings, capture
+    from cellscan.recordings.drivers.capture import CaptureSettings, capture
     from cellscan.recordings.drivers.replay import ReplayCamera, ReplayClock, ReplayRobot
-    from cellscan.recordings.robot import RobotModel
-    from cellscan.recordings.trajectory import JointTrajectory
-    from cellscan.recordings.writer import RecordingWriter
+    from cellscan.recordings.formats.writer import RecordingWriter
+    from cellscan.recordings.models.robot import RobotModel
+    from cellscan.recordings.models.trajectory import JointTrajectory
 
     robot = RobotModel.builtin()
     idle = JointTrajectory(robot.joint_names, np.array([0.0, 1.0]), np.zeros((2, 6)))

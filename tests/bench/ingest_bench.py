@@ -51,7 +51,7 @@ print(n, dt, int(open('/proc/self/status').read().split('VmHWM:')[1].split()[0])
 
 def recording(frames: int) -> Path:
     """Generate (once) the synthetic 848x480 ROS 2 MCAP bag of ``frames`` frames."""
-    from cellscan.recordings.synthetic import PlaneScanSpec, write_plane_scan
+    from cellscan.recordings.sim.synthetic import PlaneScanSpec, write_plane_scan
 
     path = BENCH_DIR / f"plane_848x480_{frames}"
     if not (path / "metadata.yaml").exists():
@@ -71,7 +71,7 @@ def child(code: str, *args: str) -> tuple[int, float, float]:
 
 def measure(frames: int) -> dict[str, float]:
     """Measure ingest and the rosbags floor on one recording."""
-    from cellscan.recordings.synthetic import DEPTH_TOPIC
+    from cellscan.recordings.sim.synthetic import DEPTH_TOPIC
 
     path = recording(frames)
     n_peer, t_peer, rss_peer = child(CHILD_ROSBAGS, str(path), DEPTH_TOPIC)

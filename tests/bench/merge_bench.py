@@ -124,8 +124,8 @@ def merged(ws: Path, method: str, noise: str) -> tuple[Any, float]:
 
 def accuracy_rows(frames: int, kept: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
     """Accuracy of every method on every scan; rows of ``kept`` for the baselines where it has them."""
+    from cellscan.recordings.geometry import scoring, surface
     from cellscan.recordings.sim.truth import read_truth_poses, truth_dir
-    from cellscan.stages.merge import evaluate
     from cellscan.stages.merge.source import read_camera
 
     rows = []
@@ -135,11 +135,11 @@ def accuracy_rows(frames: int, kept: list[dict[str, Any]] | None = None) -> list
         recording = ws.with_suffix("")
         import open3d as o3d
 
-        surface = evaluate.Surface(o3d.io.read_triangle_mesh(truth_dir(recording) / "scene.ply"))
+        truth = surface.Surface(o3d.io.read_triangle_mesh(truth_dir(recording) / "scene.ply"))
         camera, _ = read_camera(ws / "ingest")
         _, poses = read_truth_poses(recording)
-        observable = evaluate.observable_surface(
-            surface, poses, camera, 0.30, 0.45, samples=1_000_000, stride=10
+        observable = scoring.observable_surface(
+            truth, poses, camera, 0.30, 0.45, samples=1_000_000, stride=10
         )
         for method in METHODS:
             old = kept_rows.get((scene, noise, method, frames))
@@ -147,7 +147,7 @@ def accuracy_rows(frames: int, kept: list[dict[str, Any]] | None = None) -> list
                 rows.append(old)
                 continue
             cloud, seconds = merged(ws, method, noise)
-            acc = evaluate.accuracy_in_range(cloud.points, surface, poses, camera, 0.30, 0.45)
+            acc = scoring.accuracy_in_range(cloud.points, truth, poses, camera, 0.30, 0.45)
             row = {
                 "scene": scene,
                 "noise": noise,
@@ -156,11 +156,11 @@ def accuracy_rows(frames: int, kept: list[dict[str, Any]] | None = None) -> list
                 "points": len(cloud.points),
                 **{k[:-2] + "_mm": round(v * 1e3, 4) for k, v in acc.items() if k.endswith("_m")},
                 "in_range_share": round(acc["in_range_share"], 4),
-                "coverage": round(evaluate.coverage(cloud.points, observable), 4),
+                "coverage": round(scoring.coverage(cloud.points, observable), 4),
                 "fps": round(frames / seconds, 1),
             }
             if method.startswith("cylinder"):
-                row.update(honesty(cloud, surface))
+                row.update(honesty(cloud, truth))
             rows.append(row)
             print(json.dumps(row), file=sys.stderr)
     return rows
@@ -169,17 +169,17 @@ def accuracy_rows(frames: int, kept: list[dict[str, Any]] | None = None) -> list
 def honesty(cloud: Any, mesh: Any) -> dict[str, Any]:
     """Share of points within their predicted 95 % bound (omega 0: the simulation has no kinematic
     error; and the paper's omega 0.7 mm), and the error against n."""
-    from cellscan.stages.merge import evaluate
+    from cellscan.recordings.geometry import scoring, surface
 
-    error = evaluate.surface_distances(cloud.points, mesh)
+    error = surface.surface_distances(cloud.points, mesh)
     ok = np.isfinite(cloud.bound95)
     bound0 = cloud.bound95[ok] - 0.0007  # the merge adds omega = 0.7 mm by default
     return {
-        "within_bound95_omega0": round(evaluate.uncertainty_honesty(error[ok], bound0), 4),
-        "within_bound95_omega0.7mm": round(evaluate.uncertainty_honesty(error[ok], cloud.bound95[ok]), 4),
+        "within_bound95_omega0": round(scoring.uncertainty_honesty(error[ok], bound0), 4),
+        "within_bound95_omega0.7mm": round(scoring.uncertainty_honesty(error[ok], cloud.bound95[ok]), 4),
         "error_vs_n": [
             [float(a), float(b) * 1e3, int(c)]
-            for a, b, c in evaluate.error_vs_n(error[ok], cloud.n[ok], bins=10)
+            for a, b, c in scoring.error_vs_n(error[ok], cloud.n[ok], bins=10)
         ],
     }
 

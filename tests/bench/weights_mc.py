@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cellscan.recordings.kinematics import look_at
+from cellscan.recordings.models.kinematics import look_at
 from cellscan.stages.merge import kernels
 
 SIGMA, DISTANCE, RADIUS, HALF_HEIGHT, FOCAL_PX = 0.005, 0.37, 0.001, 0.010, 600.0

@@ -1,0 +1,1 @@
+"""Recording formats: open and stream any supported recording, write recordings, find topics, decode depth."""

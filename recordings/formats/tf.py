@@ -1,0 +1,73 @@
+"""Static transform trees from ``tf2_msgs/TFMessage`` and conversions between messages and matrices."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from cellscan.recordings.formats.errors import RecordingContentError
+
+
+def transform_to_matrix(transform: Any) -> np.ndarray:
+    """Convert a ``geometry_msgs/Transform`` to a 4x4 homogeneous matrix."""
+    t, q = transform.translation, transform.rotation
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
+    out[:3, 3] = [t.x, t.y, t.z]
+    return out
+
+
+def invert(parent_T_child: np.ndarray) -> np.ndarray:
+    """Invert a rigid 4x4 transform."""
+    out = np.eye(4)
+    rot = parent_T_child[:3, :3]
+    out[:3, :3] = rot.T
+    out[:3, 3] = -rot.T @ parent_T_child[:3, 3]
+    return out
+
+
+class TransformTree:
+    """A tree of static transforms, each child with one parent (as tf requires)."""
+
+    def __init__(self) -> None:
+        self._parent: dict[str, tuple[str, np.ndarray]] = {}
+
+    def add_message(self, msg: Any) -> None:
+        """Add every transform of a ``TFMessage``; a later transform of a child replaces an earlier."""
+        for stamped in msg.transforms:
+            parent = str(stamped.header.frame_id).lstrip("/")
+            child = str(stamped.child_frame_id).lstrip("/")
+            self._parent[child] = (parent, transform_to_matrix(stamped.transform))
+
+    @property
+    def frames(self) -> set[str]:
+        """All frame names in the tree."""
+        return set(self._parent) | {p for p, _ in self._parent.values()}
+
+    def _to_root(self, frame: str) -> list[tuple[str, np.ndarray]]:
+        """Return [(ancestor, ancestor_T_frame)] from the frame itself up to the root."""
+        chain, seen = [(frame, np.eye(4))], {frame}
+        while frame in self._parent:
+            parent, parent_T_frame = self._parent[frame]
+            if parent in seen:
+                raise RecordingContentError(f"/tf_static: frames form a loop at {parent}")
+            seen.add(parent)
+            chain.append((parent, parent_T_frame @ chain[-1][1]))
+            frame = parent
+        return chain
+
+    def lookup(self, parent: str, child: str) -> np.ndarray:
+        """Return ``parent_T_child``.
+
+        Raises:
+            RecordingContentError: The frames are not connected.
+        """
+        up_child = dict(self._to_root(child))  # frame -> frame_T_child
+        for frame, frame_T_parent in self._to_root(parent):
+            if frame in up_child:
+                return np.asarray(invert(frame_T_parent) @ up_child[frame], dtype=np.float64)
+        raise RecordingContentError(
+            f"/tf_static: no chain from {parent} to {child}; frames present: {', '.join(sorted(self.frames))}"
+        )

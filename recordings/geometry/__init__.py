@@ -1,0 +1,1 @@
+"""Geometry: meshes ready for distance queries, scoring a cloud against a mesh, PLY clouds."""

@@ -1,0 +1,99 @@
+"""The HTML report in headless Chromium: it loads offline, without console errors, and the 3D view renders.
+
+Runs where Chromium is installed; CI installs it (``.ci/run``), so there it always runs. The
+screenshot is kept as a test artefact in ``build/test-artifacts/report.png``.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+from factory import DATA, ROOT
+
+from cellscan.pipeline.cli import cli
+from cellscan.recordings.sim import scripted
+from cellscan.recordings.sim.scenes import scene_path
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+ARTIFACTS = ROOT / "build" / "test-artifacts"
+FLAGS = [
+    "--headless=new",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--enable-unsafe-swiftshader",
+    "--use-angle=swiftshader",
+    "--allow-file-access-from-files",
+    "--virtual-time-budget=8000",
+]
+pytestmark = pytest.mark.skipif(
+    CHROMIUM is None and not os.environ.get("CI"), reason="Chromium not installed"
+)
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    ws = tmp_path_factory.mktemp("ws")
+    pose = ",".join(str(v) for v in (*scripted.DEFAULT_BASE_T_PART[:3, 3], 0, 0, 0))
+    args = [
+        "run",
+        str(DATA / "sim_part_a.mcap"),
+        "-o",
+        str(ws),
+        "--reference",
+        str(scene_path("part_a")),
+        "--part-pose",
+        pose,
+        "--best-fit",
+    ]
+    result = CliRunner().invoke(cli, args)
+    assert result.exit_code == 0, result.output
+    return ws / "report" / "report.html"
+
+
+def chromium(*args: str) -> subprocess.CompletedProcess[str]:
+    assert CHROMIUM is not None, "CI must install Chromium (Debian package chromium)"
+    # No network: the report must not need any (it is one self-contained file).
+    return subprocess.run(
+        [CHROMIUM, *FLAGS, "--proxy-server=127.0.0.1:9", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+
+
+@pytest.mark.slow
+def test_report_is_self_contained(report: Path) -> None:
+    text = report.read_text()
+    assert not re.search(r"""(src|href)=["']?(https?:)?//""", text)  # nothing fetched from anywhere
+    for heading in (
+        "Deviation, in 3D",
+        "Statistics",
+        "Static views",
+        "Histogram",
+        "Worst regions",
+        "Uncertainty against the actual error",
+        "After best-fit alignment",
+        "Inputs",
+    ):
+        assert heading in text
+    assert "deviation (mm)" in text  # every colour map has a legend with its unit
+
+
+@pytest.mark.slow
+def test_report_renders_in_chromium_without_console_errors(report: Path) -> None:
+    dom = chromium("--enable-logging=stderr", "--v=0", "--dump-dom", report.as_uri())
+    assert 'data-rendered="yes"' in dom.stdout, dom.stderr[-2000:]
+    console = [line for line in dom.stderr.splitlines() if "CONSOLE" in line]
+    assert not [line for line in console if re.search(r"error|uncaught", line, re.IGNORECASE)], console
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    shot = ARTIFACTS / "report.png"
+    shot.unlink(missing_ok=True)
+    chromium("--window-size=1400,2200", f"--screenshot={shot}", report.as_uri())
+    assert shot.is_file() and shot.stat().st_size > 50_000
