@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .machine import machine_info
+
 BENCH_DIR = Path(__file__).resolve().parents[2] / "bench" / "work"
 
 
@@ -92,6 +94,7 @@ def main() -> None:
     result = {
         "benchmark": "simulator fps; capture of 1280x720 at 30 fps (replayed at the recorded pace)",
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}",
+        "measured": machine_info(),
         "simulator_fps": sim,
         "capture_realtime_1280x720_30fps": {
             "frames": realtime["frames_received"],

@@ -19,6 +19,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from .machine import machine_info
+
 BENCH_DIR = Path(__file__).resolve().parents[2] / "bench" / "work"
 
 CHILD_INGEST = """
@@ -99,6 +101,7 @@ def main() -> None:
     result = {
         "benchmark": "ingest 848x480 16UC1 from a ROS 2 MCAP bag",
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}",
+        "measured": machine_info(),
         "rows": rows,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -30,6 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from .machine import machine_info
+
 BENCH_DIR = Path(__file__).resolve().parents[2] / "bench" / "work"
 # cylinder: the default (gate="hybrid"); cylinder_point: gate="point", the paper's rule for every voxel;
 # cylinder_full: neighbours="cylinder" (N_i = every voxel the cylinder reaches); cylinder_borrow:
@@ -304,6 +306,9 @@ def main() -> None:
     result: dict[str, Any] = {
         "benchmark": "merge: accuracy, speed, memory, uncertainty honesty (cylinder merge vs Open3D TSDF)",
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}",
+        "measured": machine_info(
+            args.out, [f"--keep-{k}" for k in ("accuracy", "baselines", "speed") if vars(args)[f"keep_{k}"]]
+        ),
         "voxel_m": 0.002,
     }
     if args.keep_accuracy and args.out.exists():

@@ -12,6 +12,8 @@ import numpy as np
 from cellscan.recordings.kinematics import look_at
 from cellscan.stages.merge import kernels
 
+from .machine import machine_info
+
 SIGMA, DISTANCE, RADIUS, HALF_HEIGHT, FOCAL_PX = 0.005, 0.37, 0.001, 0.010, 600.0
 
 
@@ -46,6 +48,7 @@ def offsets(tilt_deg: float, trials: int, seed: int = 0) -> dict[str, float]:
 
 
 def main() -> None:
+    print(f"measured: {machine_info()}")
     for tilt in (0.0, 20.0, 40.0, 60.0):
         row = {k: round(v, 4) for k, v in offsets(tilt, 30_000).items()}
         print(f"{tilt:4.0f} deg: {row}")
