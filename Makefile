@@ -28,7 +28,7 @@ test: setup lint
 test-fast: setup
 	$(BIN)/pytest -q -m "not slow"
 
-# mypy cannot follow setuptools' package-dir mapping, so it reads the packages through a symlink farm.
+# mypy and import-linter cannot follow setuptools' package-dir mapping: they read the packages through a symlink farm.
 $(MYPY_SHIM)/cellscan:
 	mkdir -p $@
 	for p in pipeline stages recordings reports; do ln -sfn ../../$$p $@/$$p; done
@@ -38,6 +38,7 @@ lint: setup $(MYPY_SHIM)/cellscan
 	$(BIN)/ruff format --check .
 	MYPYPATH=$(MYPY_SHIM) $(BIN)/mypy -p cellscan.pipeline -p cellscan.stages -p cellscan.recordings -p cellscan.reports
 	MYPYPATH=$(MYPY_SHIM):tests $(BIN)/mypy tests
+	PYTHONPATH=$(MYPY_SHIM) $(BIN)/lint-imports --no-cache
 
 format: setup
 	$(BIN)/ruff check --fix .

@@ -1,17 +1,19 @@
-"""The stage wiring of the DAG: names, upstream stages, outputs and how each is called.
+"""The stage wiring of the DAG: names, inputs, outputs, default settings and how each stage is called.
 
-The algorithms live in :mod:`cellscan.stages` as plain functions; this module only says how the runner
-calls them. Later stages (calibrate, plan, capture, merge, report) join this table.
+The algorithms live in :mod:`cellscan.stages` as plain functions of named inputs; this module only says
+which artefacts each one reads and writes and how the runner calls it. A new stage is one entry in
+:data:`STAGES`: the runner fingerprints what it declares, and :func:`order` puts it where its upstream
+stages say. Stage packages are imported only when a stage runs, so the CLI starts fast.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-from cellscan.stages import ingest, merge, report
+from cellscan.pipeline.errors import PipelineError
 
 
 class StageResult(Protocol):
@@ -32,12 +34,22 @@ class Settings(Protocol):
 
 @dataclass(frozen=True)
 class StageCall:
-    """Everything a stage function receives from the runner."""
+    """Everything a stage function receives from the runner.
 
-    ws: Path
+    Attributes:
+        out_dir: The temporary folder the stage writes its outputs into.
+        settings: The stage's typed settings.
+        sources: External inputs by name (files outside the workspace).
+        upstream: Folder of each upstream stage that has run, by stage name.
+        manifests: Manifest of each upstream stage that has run, by stage name.
+        progress: Callback (done, total) for long loops.
+    """
+
     out_dir: Path
     settings: Any
-    sources: dict[str, Path]
+    sources: Mapping[str, Path]
+    upstream: Mapping[str, Path]
+    manifests: Mapping[str, Mapping[str, Any]]
     progress: Callable[[int, int], None] | None
 
 
@@ -46,13 +58,17 @@ class Stage:
     """One node of the DAG.
 
     Attributes:
-        name: Stage name, also its folder in the workspace and its CLI command.
+        name: Stage name, also its CLI command.
         summary: One line for ``--help`` and logs.
         sources: Names of the external inputs it reads (files outside the workspace).
-        upstream: Stages whose artefacts it reads.
-        outputs: Files it writes into ``WS/<name>/`` besides the manifest.
+        upstream: Stages whose artefacts it must have.
+        outputs: Files it writes into its folder besides the manifest.
         call: Adapter from a :class:`StageCall` to the stage function.
-        folder: Its folder in the workspace (default: its name).
+        defaults: The stage's default settings, for runs that give none.
+        optional: Stages whose artefacts it reads when they exist (provenance, not data).
+        folder: Its folder in the workspace (default: its name). Two stages that share a folder are
+            alternative ways of making the same artefacts.
+        in_runs: Whether :func:`order` schedules it (False for an alternative producer).
     """
 
     name: str
@@ -61,28 +77,75 @@ class Stage:
     upstream: tuple[str, ...]
     outputs: tuple[str, ...]
     call: Callable[[StageCall], StageResult]
+    defaults: Callable[[], Settings]
+    optional: tuple[str, ...] = ()
     folder: str = ""
+    in_runs: bool = True
 
     @property
     def directory(self) -> str:
         """The stage's folder name in the workspace."""
         return self.folder or self.name
 
+    @property
+    def reads(self) -> tuple[str, ...]:
+        """Every upstream stage whose folder it may read: required first, then optional."""
+        return self.upstream + self.optional
+
 
 def _ingest(c: StageCall) -> StageResult:
+    from cellscan.stages import ingest
+
     return ingest.ingest(c.sources["recording"], c.settings, c.out_dir, c.progress)
 
 
+def _ingest_defaults() -> Settings:
+    from cellscan.stages.ingest import IngestSettings
+
+    return IngestSettings()
+
+
 def _merge(c: StageCall) -> StageResult:
-    return merge.merge(c.ws / "ingest", c.settings, c.out_dir, c.progress)
+    from cellscan.stages import merge
+
+    return merge.merge(c.upstream["ingest"], c.settings, c.out_dir, c.progress)
+
+
+def _merge_defaults() -> Settings:
+    from cellscan.stages.merge import MergeSettings
+
+    return MergeSettings()
 
 
 def _merge_follow(c: StageCall) -> StageResult:
+    from cellscan.stages import merge
+
     return merge.merge_follow(c.sources["recording"], c.settings, c.out_dir)
 
 
+def _merge_follow_defaults() -> Settings:
+    from cellscan.stages.merge import FollowSettings
+
+    return FollowSettings()
+
+
 def _report(c: StageCall) -> StageResult:
-    return report.report(c.ws, c.sources["reference"], c.settings, c.out_dir)
+    from cellscan.stages import report
+
+    return report.report(
+        c.upstream["merge"],
+        c.sources["reference"],
+        c.settings,
+        c.out_dir,
+        ingest_dir=c.upstream.get("ingest"),
+        provenance=c.manifests,
+    )
+
+
+def _report_defaults() -> Settings:
+    from cellscan.stages.report import ReportSettings
+
+    return ReportSettings()
 
 
 STAGES: dict[str, Stage] = {
@@ -91,32 +154,71 @@ STAGES: dict[str, Stage] = {
         summary="read a recording into frames, camera, joints and poses artefacts",
         sources=("recording",),
         upstream=(),
-        outputs=ingest.OUTPUTS,
+        outputs=("frames.parquet", "camera.parquet", "joints.parquet", "poses.parquet"),
         call=_ingest,
+        defaults=_ingest_defaults,
     ),
     "merge": Stage(
         name="merge",
         summary="merge the posed frames into one cloud with per-point uncertainty",
         sources=(),
         upstream=("ingest",),
-        outputs=merge.OUTPUTS,
+        outputs=("cloud.ply", "voxels.parquet"),
         call=_merge,
+        defaults=_merge_defaults,
     ),
     "merge-follow": Stage(
         name="merge-follow",
         summary="merge a recording while the replay driver plays it (streaming)",
         sources=("recording",),
         upstream=(),
-        outputs=merge.OUTPUTS,
+        outputs=("cloud.ply", "voxels.parquet"),
         call=_merge_follow,
+        defaults=_merge_follow_defaults,
         folder="merge",
+        in_runs=False,
     ),
     "report": Stage(
         name="report",
         summary="deviation of the merged cloud from the reference",
         sources=("reference",),
         upstream=("merge",),
-        outputs=report.OUTPUTS,
+        optional=("ingest",),
+        outputs=("deviation.parquet", "deviation.ply", "summary.json", "report.html"),
         call=_report,
+        defaults=_report_defaults,
     ),
 }
+
+
+def order(target: str, stages: Mapping[str, Stage] | None = None) -> list[str]:
+    """The stages a run to ``target`` executes, each after every stage it reads (depth-first order).
+
+    Optional upstream stages are scheduled too when they take part in runs, so that a run records their
+    provenance. Alternative producers (``in_runs=False``) are never scheduled.
+
+    Raises:
+        PipelineError: ``target`` is unknown, or the table has a cycle or names an unknown stage.
+    """
+    table = STAGES if stages is None else stages
+    done: list[str] = []
+    visiting: set[str] = set()
+
+    def visit(name: str, wanted_by: str) -> None:
+        if name in done:
+            return
+        if name not in table:
+            raise PipelineError(f"stage {wanted_by!r} reads unknown stage {name!r}")
+        if name in visiting:
+            raise PipelineError(f"the stage table has a cycle through {name!r}")
+        visiting.add(name)
+        for up in table[name].reads:
+            if table.get(up) is None or table[up].in_runs:
+                visit(up, name)
+        visiting.discard(name)
+        done.append(name)
+
+    if target not in table:
+        raise PipelineError(f"unknown stage {target!r}; expected one of {', '.join(table)}")
+    visit(target, target)
+    return done

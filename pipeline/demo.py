@@ -15,15 +15,14 @@ import numpy as np
 import open3d as o3d
 import pyarrow.parquet as pq
 
-from cellscan.pipeline.runner import StageRun, run_stage
+from cellscan.pipeline.runner import StageRun, run_pipeline
 from cellscan.recordings.geometry import surface
 from cellscan.recordings.geometry.ply import read_ply
 from cellscan.recordings.models.camera import CameraIntrinsics
 from cellscan.recordings.sim.scan import SimScanSpec, simulate_capture
 from cellscan.recordings.sim.scenes import scene_path
 from cellscan.recordings.sim.truth import read_truth_poses, truth_dir
-from cellscan.stages.ingest import IngestSettings, read_depth
-from cellscan.stages.merge import MergeSettings
+from cellscan.stages.ingest import read_depth
 from cellscan.stages.report import ReportSettings
 
 POINTS_PER_FRAME = 4000  # the check samples points: distances to a mesh are costly, statistics need few
@@ -50,10 +49,17 @@ def run_demo(ws: Path, spec: SimScanSpec, max_frames: int | None) -> DemoResult:
     recording = ws / "recording" / f"scan_{spec.scene}"
     recording.parent.mkdir(parents=True, exist_ok=True)
     stats, _ = simulate_capture(recording, spec, max_frames=max_frames)
-    run = run_stage(ws, "ingest", IngestSettings(), {"recording": recording})
-    merged = run_stage(ws, "merge", MergeSettings(), {})
     pose = tuple(spec.base_T_part.ravel().tolist())
-    run_stage(ws, "report", ReportSettings(base_T_part=pose), {"reference": scene_path(spec.scene)})
+    runs = {
+        r.stage: r
+        for r in run_pipeline(
+            ws,
+            "report",
+            {"report": ReportSettings(base_T_part=pose)},
+            {"recording": recording, "reference": scene_path(spec.scene)},
+        )
+    }
+    run, merged = runs["ingest"], runs["merge"]
     pose_error = compare_poses(ws / "ingest", recording)
     scene = truth_dir(recording) / "scene.ply"
     distances = surface_distances(ws / "ingest", scene, spec.seed)

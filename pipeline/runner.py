@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from importlib.metadata import version
@@ -20,7 +20,8 @@ from cellscan.pipeline.artefacts import (
     stage_folder,
     write_json,
 )
-from cellscan.pipeline.dag import STAGES, Settings, StageCall
+from cellscan.pipeline.dag import STAGES, Settings, Stage, StageCall, order
+from cellscan.pipeline.errors import PipelineError
 
 log = logging.getLogger("cellscan")
 
@@ -45,12 +46,21 @@ def cellscan_version() -> str:
     return version("cellscan")
 
 
-def _inputs(ws: Path, upstream: tuple[str, ...], sources: dict[str, Path]) -> dict[str, Any]:
+def _upstream(ws: Path, stage: Stage) -> dict[str, dict[str, Any]]:
+    """Manifests of the upstream stages: every required one (or an error), the optional ones that ran."""
+    manifests = {name: require_manifest(ws, STAGES[name].directory) for name in stage.upstream}
+    for name in stage.optional:
+        manifest = read_manifest(ws / STAGES[name].directory)
+        if manifest is not None:
+            manifests[name] = manifest
+    return manifests
+
+
+def _inputs(sources: dict[str, Path], manifests: dict[str, dict[str, Any]]) -> dict[str, Any]:
     inputs: dict[str, Any] = {
         name: {"path": str(path), "sha256": sha256_tree(path)} for name, path in sorted(sources.items())
     }
-    for name in upstream:
-        manifest = require_manifest(ws, name)
+    for name, manifest in manifests.items():
         inputs[name] = {"outputs": {k: v["sha256"] for k, v in manifest["outputs"].items()}}
     return inputs
 
@@ -93,11 +103,12 @@ def run_stage(
         Whether it ran, and its manifest.
     """
     stage = STAGES[name]
+    manifests = _upstream(ws, stage)
     planned = {
         "stage": name,
         "cellscan_version": cellscan_version(),
         "parameters": settings.to_params(),
-        "inputs": _inputs(ws, stage.upstream, sources),
+        "inputs": _inputs(sources, manifests),
     }
     folder = stage.directory
     existing = read_manifest(ws / folder)
@@ -112,7 +123,8 @@ def run_stage(
         return StageRun(name, True, existing)
     started, t0 = datetime.now(UTC), time.perf_counter()
     with stage_folder(ws, folder) as out:
-        result = stage.call(StageCall(ws, out, settings, sources, progress))
+        folders = {up: ws / STAGES[up].directory for up in manifests}
+        result = stage.call(StageCall(out, settings, sources, folders, manifests, progress))
         manifest = {
             **planned,
             "outputs": describe_outputs(out, stage.outputs),
@@ -125,3 +137,52 @@ def run_stage(
         }
         write_json(out / MANIFEST, manifest)
     return StageRun(name, False, manifest)
+
+
+def run_pipeline(
+    ws: Path,
+    target: str,
+    settings: Mapping[str, Settings],
+    sources: dict[str, Path],
+    *,
+    force: bool = False,
+    progress: Callable[[str], Callable[[int, int], None] | None] | None = None,
+    done: Callable[[StageRun], None] | None = None,
+) -> list[StageRun]:
+    """Run every stage ``target`` needs, in dependency order (:func:`~cellscan.pipeline.dag.order`).
+
+    Args:
+        ws: Workspace folder.
+        target: The last stage to run.
+        settings: Settings by stage name; a stage missing here runs with its defaults.
+        sources: External inputs by name, for every stage that declares them.
+        force: Rerun every stage even when up to date.
+        progress: Given a stage name, the (done, total) callback for its long loops.
+        done: Called with each stage's outcome as soon as it has run (or been skipped).
+
+    Returns:
+        Each stage's outcome, in the order run.
+
+    Raises:
+        PipelineError: A stage needs an external input that ``sources`` lacks.
+    """
+    names = order(target)
+    for name in names:
+        missing = [s for s in STAGES[name].sources if s not in sources]
+        if missing:
+            raise PipelineError(f"stage {name!r} needs the input {', '.join(missing)}")
+    runs = []
+    for name in names:
+        stage = STAGES[name]
+        run = run_stage(
+            ws,
+            name,
+            settings.get(name) or stage.defaults(),
+            {s: sources[s] for s in stage.sources},
+            force=force,
+            progress=progress(name) if progress else None,
+        )
+        runs.append(run)
+        if done is not None:
+            done(run)
+    return runs

@@ -19,8 +19,7 @@ from cellscan.pipeline.cli.options import (
 )
 from cellscan.pipeline.cli.report import reference_option, report_settings, show, with_report_options
 from cellscan.pipeline.config import load_config
-from cellscan.pipeline.runner import run_stage
-from cellscan.stages.merge import MergeSettings
+from cellscan.pipeline.runner import StageRun, run_pipeline
 
 
 @click.command("run")
@@ -34,7 +33,9 @@ from cellscan.stages.merge import MergeSettings
 def run_command(
     recording: Path, ws: Path, reference: Path | None, config: Path | None, force: bool, **opts: Any
 ) -> None:
-    """Run ingest, merge and report on RECORDING into WS (stages that are up to date are skipped).
+    """Run every stage from RECORDING to the report into WS, in dependency order.
+
+    Stages whose code, parameters and inputs are unchanged are skipped.
 
     \b
     Example:
@@ -42,13 +43,20 @@ def run_command(
     """
     if reference is None:
         raise click.UsageError("--reference is required")
-    if reference is None:
-        raise click.UsageError("--reference is required")
-    ingested = run_stage(
-        ws, "ingest", settings_from(load_config(config)), {"recording": recording}, force=force
+
+    def done(run: StageRun) -> None:
+        if run.stage == "ingest":
+            report_ingest(run, ws)
+        elif run.stage == "report":
+            show(run, ws)
+        else:
+            echo(f"{run.stage}: {'up to date, skipped' if run.skipped else 'done'} -> {ws / run.stage}")
+
+    run_pipeline(
+        ws,
+        "report",
+        {"ingest": settings_from(load_config(config)), "report": report_settings(config, opts)},
+        {"recording": recording, "reference": reference},
+        force=force,
+        done=done,
     )
-    report_ingest(ingested, ws)
-    merged = run_stage(ws, "merge", MergeSettings(), {}, force=force)
-    echo(f"merge: {merged.manifest['counts']['points']} points -> {ws / 'merge' / 'cloud.ply'}")
-    reported = run_stage(ws, "report", report_settings(config, opts), {"reference": reference}, force=force)
-    show(reported, ws)

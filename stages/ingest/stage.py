@@ -32,7 +32,6 @@ from cellscan.stages.ingest.joints import JointSamples, interpolate
 Progress = Callable[[int, int], None]
 """Called with (frames done, frames in the recording) as frames stream."""
 
-OUTPUTS = ("frames.parquet", "camera.parquet", "joints.parquet", "poses.parquet")
 MATRIX = pa.list_(pa.float64(), 16)
 
 

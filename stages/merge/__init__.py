@@ -3,7 +3,6 @@
 from cellscan.stages.merge.cylinder import CylinderMerge, CylinderSettings, VoxelCloud
 from cellscan.stages.merge.stage import (
     METHODS,
-    OUTPUTS,
     FollowSettings,
     MergeSettings,
     MergeSummary,
@@ -14,7 +13,6 @@ from cellscan.stages.merge.stage import (
 
 __all__ = [
     "METHODS",
-    "OUTPUTS",
     "CylinderMerge",
     "CylinderSettings",
     "FollowSettings",

@@ -29,7 +29,6 @@ from cellscan.stages.merge.source import PosedFrame, ingest_frames, read_camera
 T = TypeVar("T")
 Method = Literal["cylinder", "append", "append_range", "tsdf"]
 METHODS: tuple[Method, ...] = ("cylinder", "append", "append_range", "tsdf")
-OUTPUTS = ("cloud.ply", "voxels.parquet")
 Progress = Callable[[int, int], None]
 
 

@@ -8,6 +8,7 @@ pass/fail verdict, coverage, the inputs and the stage timings).
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,7 +29,8 @@ from cellscan.stages.report.deviation import (
 )
 from cellscan.stages.report.errors import ReportError
 
-OUTPUTS = ("deviation.parquet", "deviation.ply", "summary.json", "report.html")
+STAGES_SHOWN = ("ingest", "merge")
+"""Upstream stages whose settings and timings the report shows, in this order."""
 
 
 @dataclass(frozen=True)
@@ -67,22 +69,38 @@ def _verdict(stats: dict[str, float], settings: ReportSettings) -> dict[str, Any
     return {**stats, "pass": bool(stats["within_tolerance"] >= settings.pass_share)}
 
 
-def _timings(ws: Path) -> dict[str, float]:
-    timings = {}
-    for stage in ("ingest", "merge"):
-        manifest = ws / stage / "manifest.json"
-        if manifest.is_file():
-            timings[stage] = float(json.loads(manifest.read_text()).get("seconds", 0.0))
-    return timings
+def _timings(provenance: Mapping[str, Mapping[str, Any]]) -> dict[str, float]:
+    return {
+        stage: float(provenance[stage].get("seconds", 0.0)) for stage in STAGES_SHOWN if stage in provenance
+    }
 
 
-def report(ws: Path, reference_path: Path, settings: ReportSettings, out_dir: Path) -> ReportSummary:
-    """Compare ``WS/merge/cloud.ply`` with the reference and write the report artefacts.
+def report(
+    merge_dir: Path,
+    reference_path: Path,
+    settings: ReportSettings,
+    out_dir: Path,
+    *,
+    ingest_dir: Path | None = None,
+    provenance: Mapping[str, Mapping[str, Any]] | None = None,
+) -> ReportSummary:
+    """Compare the merged cloud with the reference and write the report artefacts.
+
+    Args:
+        merge_dir: The merge stage's folder (``cloud.ply``).
+        reference_path: CAD mesh or reference cloud.
+        settings: Report parameters.
+        out_dir: Where the artefacts go.
+        ingest_dir: The ingest stage's folder, when the cloud came from one (``poses.parquet``: the
+            hand-eye the report shows).
+        provenance: The upstream stages' manifests by stage name (settings, timings, inputs), shown
+            in the report.
 
     Raises:
         ReportError: No cloud, a bad reference, or no point within ``max_distance_m``.
     """
-    cloud_path = ws / "merge" / "cloud.ply"
+    provenance = provenance or {}
+    cloud_path = merge_dir / "cloud.ply"
     if not cloud_path.is_file():
         raise ReportError(f"{cloud_path}: missing; run `cellscan merge` into this workspace first")
     cloud = read_ply(cloud_path)
@@ -101,14 +119,14 @@ def report(ws: Path, reference_path: Path, settings: ReportSettings, out_dir: Pa
     summary: dict[str, Any] = {
         "points": int(kept.sum()),
         "no_data": int((~kept).sum()),
-        "frames": int(json.loads((ws / "merge" / "manifest.json").read_text())["counts"].get("frames", 0)),
+        "frames": int(provenance.get("merge", {}).get("counts", {}).get("frames", 0)),
         **_verdict(statistics(deviation[kept], settings.tolerance_m), settings),
         "coverage": reference_coverage(points[kept], reference),
         "signed": signed,
         "reference": {"path": str(reference_path), "kind": reference.kind},
         "tolerance_mm": settings.tolerance_m * 1e3,
         "max_distance_mm": settings.max_distance_m * 1e3,
-        "timings_s": _timings(ws),
+        "timings_s": _timings(provenance),
     }
     if settings.best_fit:
         summary["best_fit"] = _best_fit(points[kept], reference, settings)
@@ -125,7 +143,7 @@ def report(ws: Path, reference_path: Path, settings: ReportSettings, out_dir: Pa
         rgb,
         cloud.get("uncertainty", nan).astype(np.float64),
         cloud.get("bound95", nan).astype(np.float64),
-        _inputs(ws),
+        _inputs(provenance, ingest_dir),
     )
     result = ReportSummary(counts={k: v for k, v in summary.items() if not isinstance(v, dict)})
     if summary["no_data"]:
@@ -137,14 +155,13 @@ def report(ws: Path, reference_path: Path, settings: ReportSettings, out_dir: Pa
     return result
 
 
-def _inputs(ws: Path) -> dict[str, Any]:
+def _inputs(provenance: Mapping[str, Mapping[str, Any]], ingest_dir: Path | None) -> dict[str, Any]:
     """What the report was made from: recording, calibration, cell settings, stage timings."""
     out: dict[str, Any] = {}
-    for stage in ("ingest", "merge"):
-        path = ws / stage / "manifest.json"
-        if not path.is_file():
+    for stage in STAGES_SHOWN:
+        manifest = provenance.get(stage)
+        if manifest is None:
             continue
-        manifest = json.loads(path.read_text())
         if stage == "ingest":
             recording = manifest["inputs"].get("recording", {})
             out["recording"] = f"{recording.get('path')} (sha256 {str(recording.get('sha256'))[:16]}…)"
@@ -152,8 +169,8 @@ def _inputs(ws: Path) -> dict[str, Any]:
             out["robot model"] = str(manifest["counts"].get("robot_model"))
         out[f"{stage} settings"] = manifest["parameters"]
         out[f"{stage} time"] = f"{manifest.get('seconds', 0):.2f} s ({manifest.get('finished', '')})"
-    poses = ws / "ingest" / "poses.parquet"
-    if poses.is_file():
+    poses = ingest_dir / "poses.parquet" if ingest_dir is not None else None
+    if poses is not None and poses.is_file():
         meta = pq.read_schema(poses).metadata or {}
         out["flange_T_camera"] = meta.get(b"flange_T_camera", b"null").decode()
     return out

@@ -15,6 +15,7 @@ from cellscan.pipeline.runner import run_stage
 from cellscan.recordings.formats.errors import RecordingContentError
 from cellscan.recordings.formats.topics import TopicOverrides
 from cellscan.stages.ingest import IngestSettings
+from cellscan.stages.merge import MergeSettings
 
 
 @pytest.fixture
@@ -108,7 +109,7 @@ def test_missing_upstream_is_a_clear_error(tmp_path: Path) -> None:
     with pytest.raises(
         WorkspaceError, match=r"ws/ingest: no manifest.json; run `cellscan ingest` into this workspace first"
     ):
-        runner._inputs(tmp_path / "ws", ("ingest",), {})
+        run_stage(tmp_path / "ws", "merge", MergeSettings(), {})
 
 
 def test_tree_hash_covers_names_and_contents(tmp_path: Path) -> None:
