@@ -6,9 +6,11 @@ import os
 from pathlib import Path
 
 import pytest
+from factory import EndToEnd
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "data" / "real"
+DATA = ROOT / "tests" / "data"
 
 
 @pytest.fixture(scope="session")
@@ -19,3 +21,32 @@ def real_data() -> Path:
             pytest.fail(f"{REAL} is missing; CI must provide ../shared beside the clone")
         pytest.skip(f"{REAL} not present")
     return REAL
+
+
+@pytest.fixture(scope="session")
+def end_to_end(tmp_path_factory: pytest.TempPathFactory) -> EndToEnd:
+    """Ingest, merge and report ``tests/data/sim_part_a.mcap`` once per session (slow tests only)."""
+    from click.testing import CliRunner
+
+    from cellscan.pipeline.cli import cli
+    from cellscan.recordings.sim import scripted
+    from cellscan.recordings.sim.scenes import scene_path
+
+    ws = tmp_path_factory.mktemp("end-to-end") / "ws"
+    pose = ",".join(str(v) for v in (*scripted.DEFAULT_BASE_T_PART[:3, 3], 0, 0, 0))
+    args = [
+        "run",
+        str(DATA / "sim_part_a.mcap"),
+        "-o",
+        str(ws),
+        "--reference",
+        str(scene_path("part_a")),
+        "--part-pose",
+        pose,
+        "--tolerance",
+        "1.0",
+        "--best-fit",
+    ]
+    result = CliRunner().invoke(cli, args)
+    assert result.exit_code == 0, result.output
+    return EndToEnd(ws, args, result.output)

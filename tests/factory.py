@@ -397,3 +397,12 @@ def _write_realsense_frame(writer: RecordingWriter, truth: RealsenseTruth, index
     )
     for key, value in metadata:
         ros1.key_value(f"{RS_DEPTH}/image/metadata", log_ns, key, value)
+
+
+@dataclass(frozen=True)
+class EndToEnd:
+    """One ``cellscan run`` of the shipped 6-frame scan of part A, shared by the report tests."""
+
+    ws: Path
+    args: list[str]
+    output: str

@@ -13,12 +13,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from click.testing import CliRunner
-from factory import DATA, ROOT
-
-from cellscan.pipeline.cli import cli
-from cellscan.recordings.sim import scripted
-from cellscan.recordings.sim.scenes import scene_path
+from factory import ROOT, EndToEnd
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
 ARTIFACTS = ROOT / "build" / "test-artifacts"
@@ -37,23 +32,8 @@ pytestmark = pytest.mark.skipif(
 
 
 @pytest.fixture(scope="module")
-def report(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    ws = tmp_path_factory.mktemp("ws")
-    pose = ",".join(str(v) for v in (*scripted.DEFAULT_BASE_T_PART[:3, 3], 0, 0, 0))
-    args = [
-        "run",
-        str(DATA / "sim_part_a.mcap"),
-        "-o",
-        str(ws),
-        "--reference",
-        str(scene_path("part_a")),
-        "--part-pose",
-        pose,
-        "--best-fit",
-    ]
-    result = CliRunner().invoke(cli, args)
-    assert result.exit_code == 0, result.output
-    return ws / "report" / "report.html"
+def report(end_to_end: EndToEnd) -> Path:
+    return end_to_end.ws / "report" / "report.html"
 
 
 def chromium(*args: str) -> subprocess.CompletedProcess[str]:

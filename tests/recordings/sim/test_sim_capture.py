@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import open3d as o3d
 import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
@@ -112,10 +113,24 @@ def test_calibration_scene_and_realtime_pace(tmp_path: Path) -> None:
     assert len(frames) == 8 and np.abs(poses - read_truth_poses(recording)[1]).max() < 1e-9
 
 
-def test_every_scene_is_available_to_capture() -> None:
-    result = CliRunner().invoke(cli, ["capture", "--help"])
-    for name in SCENES:
-        assert name in result.output
+@pytest.mark.parametrize("name", SCENES)
+def test_every_scene_captures_its_own_mesh(tmp_path: Path, name: str) -> None:
+    # Each scene the capture command offers records that scene: the part's mesh placed on the table
+    # in the truth, and frames whose depth sees it.
+    out = tmp_path / name
+    args = ["capture", "-o", str(out), "--scene", name, "--resolution", "96x54", "--max-frames", "2"]
+    if name == "table":
+        args += ["--kind", "calibration"]  # a scan path follows a part; the bare table is for calibration
+    result = CliRunner().invoke(cli, args)
+    assert result.exit_code == 0, result.output
+    info = json.loads((truth_dir(out) / "truth.json").read_text())
+    assert info["scene"] == name
+    truth = o3d.io.read_triangle_mesh(truth_dir(out) / "scene.ply")
+    expected = scene_mesh(SimScanSpec(scene=name, base_T_part=np.array(info["base_T_part"]).reshape(4, 4)))
+    assert len(truth.triangles) == len(expected.triangles)
+    np.testing.assert_allclose(np.asarray(truth.vertices), np.asarray(expected.vertices), atol=1e-6)
+    frames, _ = ingested(out, tmp_path)
+    assert len(frames) == 2 and all(f["valid_pixels"] > 0 for f in frames)
 
 
 def test_mismatched_drivers_are_a_clear_error(tmp_path: Path) -> None:

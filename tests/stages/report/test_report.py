@@ -10,7 +10,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 from click.testing import CliRunner
-from factory import DATA
+from factory import DATA, EndToEnd
 
 from cellscan.pipeline.cli import cli
 from cellscan.recordings.geometry.surface import sample_surface
@@ -88,25 +88,9 @@ def test_reference_errors(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_run_end_to_end_on_a_simulated_scan(tmp_path: Path) -> None:
-    ws = tmp_path / "ws"
-    pose = ",".join(str(v) for v in (*scripted.DEFAULT_BASE_T_PART[:3, 3], 0, 0, 0))
-    args = [
-        "run",
-        str(DATA / "sim_part_a.mcap"),
-        "-o",
-        str(ws),
-        "--reference",
-        str(scene_path("part_a")),
-        "--part-pose",
-        pose,
-        "--tolerance",
-        "1.0",
-        "--best-fit",
-    ]
-    result = CliRunner().invoke(cli, args)
-    assert result.exit_code == 0, result.output
-    assert "report: " in result.output and "best fit:" in result.output
+def test_run_end_to_end_on_a_simulated_scan(end_to_end: EndToEnd) -> None:
+    ws = end_to_end.ws
+    assert "report: " in end_to_end.output and "best fit:" in end_to_end.output
     summary = json.loads((ws / "report" / "summary.json").read_text())
     for key in (
         "points",
@@ -126,7 +110,7 @@ def test_run_end_to_end_on_a_simulated_scan(tmp_path: Path) -> None:
     assert summary["frames"] == 6 and summary["signed"] and summary["reference"]["kind"] == "mesh"
     assert abs(summary["mean_mm"]) < 0.5 and summary["p50_mm"] < 0.5
     assert (ws / "report" / "deviation.ply").is_file() and (ws / "report" / "deviation.parquet").is_file()
-    again = CliRunner().invoke(cli, args)
+    again = CliRunner().invoke(cli, end_to_end.args)
     assert again.exit_code == 0 and "up to date" in again.output
 
 
