@@ -7,9 +7,12 @@ leaves a half-written artefact where a later stage (or a person) would read it.
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import hashlib
 import json
 import os
+import re
 import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -20,6 +23,9 @@ from cellscan.pipeline.errors import WorkspaceError
 
 MANIFEST = "manifest.json"
 CHUNK = 1 << 20
+_TEMPORARY = re.compile(r"^\.(?P<stage>.+)\.(?P<kind>tmp|old)-(?P<pid>\d+)$")
+_HELD: dict[str, tuple[int, int]] = {}
+"""Workspace locks this process holds: real path -> (directory fd, depth), so nested runs re-enter."""
 
 
 def sha256_file(path: Path) -> str:
@@ -102,3 +108,88 @@ def describe_outputs(stage_dir: Path, names: tuple[str, ...]) -> dict[str, dict[
             raise WorkspaceError(f"{path}: the stage did not write this declared output")
         out[name] = {"sha256": sha256_file(path), "bytes": path.stat().st_size}
     return out
+
+
+def verify_outputs(stage_dir: Path, manifest: dict[str, Any]) -> list[str]:
+    """Names of the outputs that are missing or whose content differs from the manifest's sha256."""
+    bad = []
+    for name, out in manifest.get("outputs", {}).items():
+        path = stage_dir / name
+        size = path.stat().st_size if path.is_file() else None
+        if size != out.get("bytes") or sha256_file(path) != out.get("sha256"):
+            bad.append(name)
+    return bad
+
+
+def clean_orphans(ws: Path) -> list[str]:
+    """Remove the temporary folders a killed stage left in ``ws``; return what was done.
+
+    Call it only while holding the workspace lock: then no other run owns them. A stage killed between
+    moving its old folder aside and moving the new one in leaves only ``.STAGE.old-PID``: that is the
+    last complete state, so it is put back.
+    """
+    done = []
+    for path in sorted(ws.iterdir()) if ws.is_dir() else []:
+        match = _TEMPORARY.match(path.name)
+        if match is None or not path.is_dir():
+            continue
+        final = ws / match["stage"]
+        if match["kind"] == "old" and not final.exists():
+            path.rename(final)
+            done.append(f"restored {final} from {path.name}")
+        else:
+            shutil.rmtree(path, ignore_errors=True)
+            done.append(f"removed {path}")
+    return done
+
+
+def _lock_holder(directory_fd: int) -> str:
+    """The PID holding an flock on the directory, from /proc/locks (Linux), or a plain description."""
+    st = os.fstat(directory_fd)
+    device = f"{os.major(st.st_dev):02x}:{os.minor(st.st_dev):02x}:{st.st_ino}"
+    try:
+        lines = Path("/proc/locks").read_text().splitlines()
+    except OSError:
+        return "another process"
+    for line in lines:
+        fields = line.split()
+        if "FLOCK" in fields and device in fields:
+            return f"PID {fields[fields.index(device) - 1]}"
+    return "another process"
+
+
+@contextmanager
+def workspace_lock(ws: Path) -> Iterator[None]:
+    """Hold the workspace's lock (an exclusive flock on its folder) for the duration of a run.
+
+    A second run into the same workspace refuses at once, naming the holder; nested calls in one
+    process re-enter. The lock goes with the process, so a killed run never leaves it behind.
+
+    Raises:
+        WorkspaceError: Another process holds the workspace.
+    """
+    ws.mkdir(parents=True, exist_ok=True)
+    key = os.path.realpath(ws)
+    if key in _HELD:
+        fd, depth = _HELD[key]
+        _HELD[key] = (fd, depth + 1)
+    else:
+        fd = os.open(key, os.O_RDONLY | os.O_DIRECTORY)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            holder = _lock_holder(fd) if exc.errno in (errno.EWOULDBLOCK, errno.EACCES) else str(exc)
+            os.close(fd)
+            raise WorkspaceError(
+                f"{ws}: in use by another cellscan run ({holder}); wait for it to finish"
+            ) from exc
+        _HELD[key] = (fd, 1)
+    try:
+        yield
+    finally:
+        fd, depth = _HELD[key]
+        if depth == 1:
+            del _HELD[key]
+            os.close(fd)
+        else:
+            _HELD[key] = (fd, depth - 1)

@@ -13,15 +13,18 @@ from typing import Any
 
 from cellscan.pipeline.artefacts import (
     MANIFEST,
+    clean_orphans,
     describe_outputs,
     read_manifest,
     require_manifest,
     sha256_tree,
     stage_folder,
+    verify_outputs,
+    workspace_lock,
     write_json,
 )
 from cellscan.pipeline.dag import STAGES, Settings, Stage, StageCall, order
-from cellscan.pipeline.errors import PipelineError
+from cellscan.pipeline.errors import PipelineError, WorkspaceError
 
 log = logging.getLogger("cellscan")
 
@@ -47,12 +50,24 @@ def cellscan_version() -> str:
 
 
 def _upstream(ws: Path, stage: Stage) -> dict[str, dict[str, Any]]:
-    """Manifests of the upstream stages: every required one (or an error), the optional ones that ran."""
+    """Manifests of the upstream stages: every required one (or an error), the optional ones that ran.
+
+    Raises:
+        WorkspaceError: A required stage has not run, or an artefact it read changed since it was written.
+    """
     manifests = {name: require_manifest(ws, STAGES[name].directory) for name in stage.upstream}
     for name in stage.optional:
         manifest = read_manifest(ws / STAGES[name].directory)
         if manifest is not None:
             manifests[name] = manifest
+    for name, manifest in manifests.items():
+        folder = ws / STAGES[name].directory
+        changed = verify_outputs(folder, manifest)
+        if changed:
+            raise WorkspaceError(
+                f"{folder / changed[0]}: differs from what `cellscan {manifest.get('stage', name)}` wrote "
+                f"(sha256 in {folder / MANIFEST}); rerun that stage with --force"
+            )
     return manifests
 
 
@@ -71,13 +86,6 @@ def _fingerprint(manifest: dict[str, Any]) -> Any:
         k: {kk: vv for kk, vv in v.items() if kk != "path"} for k, v in manifest.get("inputs", {}).items()
     }
     return manifest.get("cellscan_version"), manifest.get("parameters"), inputs
-
-
-def _intact(stage_dir: Path, manifest: dict[str, Any]) -> bool:
-    outputs = manifest.get("outputs", {})
-    return all(
-        (stage_dir / n).is_file() and (stage_dir / n).stat().st_size == o["bytes"] for n, o in outputs.items()
-    )
 
 
 def run_stage(
@@ -102,6 +110,20 @@ def run_stage(
     Returns:
         Whether it ran, and its manifest.
     """
+    with workspace_lock(ws):
+        for line in clean_orphans(ws):
+            log.info("%s: %s (left by an interrupted run)", name, line)
+        return _run_locked(ws, name, settings, sources, force, progress)
+
+
+def _run_locked(
+    ws: Path,
+    name: str,
+    settings: Settings,
+    sources: dict[str, Path],
+    force: bool,
+    progress: Callable[[int, int], None] | None,
+) -> StageRun:
     stage = STAGES[name]
     manifests = _upstream(ws, stage)
     planned = {
@@ -117,7 +139,7 @@ def run_stage(
         and existing
         and existing.get("stage") == name
         and _fingerprint(existing) == _fingerprint(planned)
-        and _intact(ws / folder, existing)
+        and not verify_outputs(ws / folder, existing)
     ):
         log.debug("%s: up to date, skipped", name)
         return StageRun(name, True, existing)
@@ -172,17 +194,18 @@ def run_pipeline(
         if missing:
             raise PipelineError(f"stage {name!r} needs the input {', '.join(missing)}")
     runs = []
-    for name in names:
-        stage = STAGES[name]
-        run = run_stage(
-            ws,
-            name,
-            settings.get(name) or stage.defaults(),
-            {s: sources[s] for s in stage.sources},
-            force=force,
-            progress=progress(name) if progress else None,
-        )
-        runs.append(run)
-        if done is not None:
-            done(run)
+    with workspace_lock(ws):
+        for name in names:
+            stage = STAGES[name]
+            run = run_stage(
+                ws,
+                name,
+                settings.get(name) or stage.defaults(),
+                {s: sources[s] for s in stage.sources},
+                force=force,
+                progress=progress(name) if progress else None,
+            )
+            runs.append(run)
+            if done is not None:
+                done(run)
     return runs
