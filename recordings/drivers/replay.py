@@ -13,11 +13,11 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 
 from cellscan.recordings.drivers.base import CameraDriver, DepthFrame, JointSample, RobotDriver
+from cellscan.recordings.drivers.choices import ReplayPace
 from cellscan.recordings.formats.depth import decode_depth, default_depth_scale
 from cellscan.recordings.formats.errors import RecordingContentError
 from cellscan.recordings.formats.reader import open_recording
@@ -25,8 +25,6 @@ from cellscan.recordings.formats.stamps import stamp_ns
 from cellscan.recordings.formats.topics import TopicOverrides, choose_topics
 from cellscan.recordings.models.camera import CameraIntrinsics
 from cellscan.recordings.models.trajectory import JointTrajectory
-
-ReplayPace = Literal["recorded", "fast"]
 
 
 @dataclass

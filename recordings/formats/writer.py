@@ -17,7 +17,7 @@ import io
 import struct
 from dataclasses import dataclass
 from functools import partial
-from typing import TYPE_CHECKING, Any, BinaryIO, Literal, Protocol, get_args
+from typing import TYPE_CHECKING, Any, BinaryIO, Protocol, get_args
 
 import numpy as np
 from mcap.writer import CompressionType
@@ -34,6 +34,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.msg import denormalize_msgtype
 from scipy.spatial.transform import Rotation
 
+from cellscan.recordings.formats.choices import Compression, Format
 from cellscan.recordings.formats.errors import RecordingContentError, RecordingFormatError
 
 if TYPE_CHECKING:
@@ -53,8 +54,6 @@ __all__ = [
     "RecordingWriter",
 ]
 
-Format = Literal["ros1", "ros2-mcap", "ros2-sqlite3", "mcap-ros1", "mcap-ros2"]
-Compression = Literal["none", "lz4", "bz2", "zstd"]
 
 _COMPRESSIONS: dict[str, tuple[str, ...]] = {
     "ros1": ("none", "lz4", "bz2"),

@@ -19,7 +19,7 @@ import time
 import xml.etree.ElementTree as ET
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
@@ -28,9 +28,8 @@ from cellscan.recordings.formats.errors import RecordingContentError
 from cellscan.recordings.models.camera import CameraIntrinsics
 from cellscan.recordings.models.robot import RobotModel
 from cellscan.recordings.models.trajectory import JointTrajectory
+from cellscan.recordings.sim.choices import Pace
 from cellscan.recordings.sim.depth_camera import DepthNoiseModel, SimulatedDepthCamera
-
-Pace = Literal["fast", "realtime"]
 
 
 @dataclass(frozen=True)

@@ -39,9 +39,9 @@ import numpy as np
 import open3d as o3d
 
 from cellscan.recordings.models.camera import CameraIntrinsics
+from cellscan.recordings.sim.choices import PresetName
 
 NoiseKind = Literal["d415", "fixed", "none"]
-PresetName = Literal["d415", "paper", "exact"]
 MeshLike = o3d.geometry.TriangleMesh | o3d.t.geometry.TriangleMesh
 
 _PRESETS: dict[str, dict[str, Any]] = {

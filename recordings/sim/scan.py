@@ -5,7 +5,6 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import open3d as o3d
@@ -16,12 +15,12 @@ from cellscan.recordings.models.camera import CameraIntrinsics
 from cellscan.recordings.models.robot import RobotModel
 from cellscan.recordings.models.trajectory import JointTrajectory
 from cellscan.recordings.sim import scenes, scripted
-from cellscan.recordings.sim.cell import KinematicErrors, Pace, make_cell
+from cellscan.recordings.sim.cell import KinematicErrors, make_cell
+from cellscan.recordings.sim.choices import Kind, Pace
 from cellscan.recordings.sim.depth_camera import DepthNoiseModel
 from cellscan.recordings.sim.synthetic import OPTICAL_FRAME
 from cellscan.recordings.sim.truth import write_truth
 
-Kind = Literal["arc", "raster", "calibration"]
 # D415 depth intrinsics of the two recommended modes (facts.md); other sizes scale from 848x480.
 D415_MODES = {(1280, 720): (896.1, 637.0, 363.9), (848, 480): (594.0, 422.0, 242.0)}
 
@@ -37,7 +36,7 @@ class SimScanSpec:
     """What to simulate.
 
     Attributes:
-        scene: Scene name (:data:`cellscan.recordings.sim.scenes.SCENES`); parts sit on the table.
+        scene: Scene name (:data:`cellscan.recordings.sim.choices.SCENES`); parts sit on the table.
         kind: Scripted trajectory: an arc or raster over the part, or calibration stops over the table.
         width: Depth image width.
         height: Depth image height.

@@ -31,12 +31,12 @@ import numpy.typing as npt
 import open3d as o3d
 from scipy.spatial import Delaunay
 
+from cellscan.recordings.sim.choices import SCENES
 from cellscan.recordings.sim.errors import SceneError
 
 Array = npt.NDArray[np.float64]
 Mesh = o3d.geometry.TriangleMesh
 
-SCENES: tuple[str, ...] = ("part_a", "part_b", "part_c", "part_d", "table", "sphere", "ball_bar", "plate")
 SCENE_DIR: Path = Path(__file__).parents[1] / "data" / "scenes"
 
 _CIRCLE_N = 48  # points on a circle: a multiple of 4 puts vertices on the bounding box
@@ -49,7 +49,7 @@ class SceneInfo:
     """What a scene is and what is known about it exactly.
 
     Attributes:
-        name: Scene name (one of :data:`SCENES`).
+        name: Scene name (one of :data:`~cellscan.recordings.sim.choices.SCENES`).
         description: One sentence.
         bbox_m: Extent along x, y, z of the part frame (m).
         features: Geometric features a scan should resolve.

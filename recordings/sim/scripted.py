@@ -37,6 +37,7 @@ from cellscan.recordings.models.kinematics import camera_ik, look_at
 from cellscan.recordings.models.robot import RobotModel
 from cellscan.recordings.models.trajectory import JointTrajectory
 from cellscan.recordings.sim import scenes
+from cellscan.recordings.sim.choices import SCENES
 from cellscan.recordings.sim.errors import ScriptedTrajectoryError
 from cellscan.recordings.sim.synthetic import LINK_T_OPTICAL, pose
 
@@ -122,8 +123,8 @@ def scan_trajectory(
     """
     robot = robot or _builtin_robot()
     label = f"scan_trajectory({part!r}, kind={kind!r})"
-    if part not in scenes.SCENES or part == "table":
-        others = ", ".join(name for name in scenes.SCENES if name != "table")
+    if part not in SCENES or part == "table":
+        others = ", ".join(name for name in SCENES if name != "table")
         raise ScriptedTrajectoryError(f"{label}: unknown part; expected one of {others}")
     if kind not in ("arc", "raster"):
         raise ScriptedTrajectoryError(f"{label}: kind must be 'arc' or 'raster'")

@@ -55,13 +55,14 @@ from __future__ import annotations
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Literal, NamedTuple, TypeVar
+from typing import Any, NamedTuple, TypeVar
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from cellscan.recordings.models.camera import CameraIntrinsics
 from cellscan.stages.merge import kernels as k
+from cellscan.stages.merge.choices import Gate, Neighbours
 from cellscan.stages.merge.errors import MergeError
 from cellscan.stages.merge.source import PosedFrame
 
@@ -83,8 +84,6 @@ MIN_RESIDUAL_VIEWS = 5  # views of its centroid the free-space test needs to jud
 # neighbours within the normal radius, when their mean normal's length is at least cos(BORROW_SPREAD).
 BORROW_NEIGHBOURS = 8
 BORROW_SPREAD = np.radians(5.0)
-Neighbours = Literal["axis", "cylinder"]
-Gate = Literal["point", "ray", "hybrid"]
 T = TypeVar("T")
 GATE_COLUMNS = 8  # centroid, normal, noisy and ray flags: a voxel's gate in one 64-byte row
 # Frames a thread takes in one kernel call: the voxel, span and pending rows that a band of one

@@ -14,21 +14,21 @@ import time
 from collections.abc import Callable, Generator, Iterable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Literal, TypeVar, cast
+from typing import Any, TypeVar, cast
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from cellscan.recordings.drivers.choices import ReplayPace
 from cellscan.recordings.geometry.ply import write_ply
 from cellscan.stages.merge import kernels as k
+from cellscan.stages.merge.choices import Method
 from cellscan.stages.merge.cylinder import CylinderMerge, CylinderSettings, VoxelCloud
 from cellscan.stages.merge.errors import MergeError
 from cellscan.stages.merge.source import PosedFrame, ingest_frames, read_camera
 
 T = TypeVar("T")
-Method = Literal["cylinder", "append", "append_range", "tsdf"]
-METHODS: tuple[Method, ...] = ("cylinder", "append", "append_range", "tsdf")
 OUTPUTS = ("cloud.ply", "voxels.parquet")
 Progress = Callable[[int, int], None]
 
@@ -56,7 +56,7 @@ class FollowSettings:
     """Parameters of a streaming merge of a replayed recording."""
 
     merge: MergeSettings = field(default_factory=MergeSettings)
-    pace: Literal["recorded", "fast"] = "recorded"
+    pace: ReplayPace = "recorded"
     flange_T_camera: tuple[float, ...] | None = None
     time_offset_s: float = 0.0
 

@@ -10,6 +10,7 @@ import pytest
 
 from cellscan.recordings.errors import RecordingError
 from cellscan.recordings.sim import scenes
+from cellscan.recordings.sim.choices import SCENES
 from cellscan.recordings.sim.errors import SceneError
 from cellscan.recordings.sim.synthetic import pose
 
@@ -27,13 +28,13 @@ def bounds(mesh: o3d.geometry.TriangleMesh) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(mesh.get_min_bound()), np.asarray(mesh.get_max_bound())
 
 
-@pytest.fixture(scope="module", params=scenes.SCENES)
+@pytest.fixture(scope="module", params=SCENES)
 def name(request: pytest.FixtureRequest) -> str:
     return str(request.param)
 
 
 def test_every_scene_has_info() -> None:
-    assert set(scenes.SCENES) == {
+    assert set(SCENES) == {
         "part_a",
         "part_b",
         "part_c",
@@ -43,7 +44,7 @@ def test_every_scene_has_info() -> None:
         "ball_bar",
         "plate",
     }
-    for scene in scenes.SCENES:
+    for scene in SCENES:
         info = scenes.scene_info(scene)
         assert info.name == scene and info.description and info.features
 
@@ -191,7 +192,7 @@ def test_write_all_reproduces_the_shipped_surfaces(tmp_path: Path) -> None:
     # on another CPU (last-bit differences in sin and cos). The surface must be the same: as many
     # facets, the same corners, and every facet one mesh alone has inside the other's.
     scenes.write_all(tmp_path / "out")
-    for name in scenes.SCENES:
+    for name in SCENES:
         written, shipped = stl_facets(tmp_path / "out" / f"{name}.stl"), stl_facets(scenes.scene_path(name))
         assert len(written) == len(shipped), name
         corners = [np.unique(f["corners"].reshape(-1, 3), axis=0) for f in (written, shipped)]

@@ -13,9 +13,9 @@ from click.testing import CliRunner
 
 from cellscan.pipeline.cli import cli
 from cellscan.recordings.drivers.replay import ReplayCamera, ReplayClock
+from cellscan.recordings.sim.choices import SCENES
 from cellscan.recordings.sim.depth_camera import DepthNoiseModel, SimulatedDepthCamera
 from cellscan.recordings.sim.scan import SimScanSpec, d415_intrinsics, scene_mesh, simulate_capture
-from cellscan.recordings.sim.scenes import SCENES
 from cellscan.recordings.sim.truth import read_truth_poses, truth_dir
 from cellscan.stages.ingest import IngestSettings, ingest, read_depth
 

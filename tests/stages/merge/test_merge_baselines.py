@@ -11,7 +11,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from cellscan.recordings.geometry import scoring, surface
-from cellscan.recordings.sim.depth_camera import DepthNoiseModel, PresetName, SimulatedDepthCamera
+from cellscan.recordings.sim.choices import PresetName
+from cellscan.recordings.sim.depth_camera import DepthNoiseModel, SimulatedDepthCamera
 from cellscan.recordings.sim.scan import d415_intrinsics
 from cellscan.stages.merge.baselines import (
     BaselineSettings,
