@@ -1,4 +1,4 @@
-"""The cell configuration file (TOML) and parsing of transforms given on the command line.
+"""The cell configuration file (TOML), and the transforms it and the command line give.
 
 Example ``cell.toml``::
 
@@ -108,21 +108,6 @@ def _check_rigid(matrix: np.ndarray, where: str) -> None:
         raise ConfigError(f"{where}: the rotation part is not a rotation matrix")
     if not np.allclose(matrix[3], [0, 0, 0, 1]):
         raise ConfigError(f"{where}: the last row must be 0 0 0 1")
-
-
-def parse_transform(text: str, where: str) -> tuple[float, ...]:
-    """Parse ``x,y,z,roll,pitch,yaw`` (6 numbers) or ``x,y,z,qx,qy,qz,qw`` (7) into a row-major 4x4."""
-    try:
-        values = [float(v) for v in text.replace(",", " ").split()]
-    except ValueError as exc:
-        raise ConfigError(f"{where}: {text!r} is not a list of numbers") from exc
-    if len(values) == 6:
-        return transform_from_table({"xyz": values[:3], "rpy": values[3:]}, where)
-    if len(values) == 7:
-        return transform_from_table({"xyz": values[:3], "quat_xyzw": values[3:]}, where)
-    raise ConfigError(
-        f"{where}: expected x,y,z,roll,pitch,yaw or x,y,z,qx,qy,qz,qw; got {len(values)} numbers"
-    )
 
 
 def _check_keys(data: dict[str, Any], path: Path) -> None:

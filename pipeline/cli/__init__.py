@@ -7,9 +7,9 @@ import logging
 import click
 
 from cellscan.pipeline.cli.capture import capture_command
-from cellscan.pipeline.cli.demo import demo
-from cellscan.pipeline.cli.ingest import ingest
-from cellscan.pipeline.cli.inspect import inspect
+from cellscan.pipeline.cli.demo import demo_command
+from cellscan.pipeline.cli.ingest import ingest_command
+from cellscan.pipeline.cli.inspect import inspect_command
 from cellscan.pipeline.cli.merge import merge_command
 from cellscan.pipeline.cli.report import report_command
 from cellscan.pipeline.cli.run import run_command
@@ -41,9 +41,9 @@ def cli(verbose: int, quiet: bool) -> None:
     logging.getLogger("cellscan").setLevel(level)
 
 
-cli.add_command(inspect)
-cli.add_command(ingest)
-cli.add_command(demo)
+cli.add_command(inspect_command)
+cli.add_command(ingest_command)
+cli.add_command(demo_command)
 cli.add_command(capture_command)
 cli.add_command(merge_command)
 cli.add_command(report_command)

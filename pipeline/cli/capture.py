@@ -4,62 +4,46 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import TYPE_CHECKING, Any, Literal, get_args
 
 import click
-import numpy as np
 
-from cellscan.pipeline.cli.options import echo, library_errors, progress_bar, warn
-from cellscan.pipeline.config import parse_transform
-from cellscan.pipeline.errors import ConfigError
-from cellscan.recordings.drivers.base import CameraDriver, RobotDriver
-from cellscan.recordings.drivers.capture import CaptureSettings, CaptureStats, capture
-from cellscan.recordings.formats.writer import Format, RecordingWriter
-from cellscan.recordings.models.robot import RobotModel
-from cellscan.recordings.models.trajectory import JointTrajectory
-from cellscan.recordings.sim.cell import KinematicErrors
-from cellscan.recordings.sim.depth_camera import DepthNoiseModel
-from cellscan.recordings.sim.scan import SimScanSpec, simulate_capture
-from cellscan.recordings.sim.scenes import SCENES
+from cellscan.pipeline.cli.options import library_errors, progress_bar, result_line, warn
+from cellscan.pipeline.cli.types import RESOLUTION, TRANSFORM, FloatVector
+from cellscan.recordings.formats.choices import FORMATS, Format
+from cellscan.recordings.sim.choices import KINDS, PACES, PRESETS, SCENES
+
+if TYPE_CHECKING:
+    from cellscan.recordings.drivers.base import CameraDriver, RobotDriver
+    from cellscan.recordings.drivers.capture import CaptureStats
+    from cellscan.recordings.models.trajectory import JointTrajectory
 
 Source = Literal["sim", "replay", "realsense", "abb"]
-
-
-def _resolution(text: str) -> tuple[int, int]:
-    try:
-        width, height = (int(v) for v in text.lower().split("x"))
-    except ValueError as exc:
-        raise ConfigError(f"--resolution: {text!r}; expected WIDTHxHEIGHT such as 848x480") from exc
-    return width, height
-
-
-def _numbers(text: str | None, n: int, option: str) -> tuple[float, ...]:
-    if text is None:
-        return (0.0,) * n
-    try:
-        values = tuple(float(v) for v in text.replace(",", " ").split())
-    except ValueError as exc:
-        raise ConfigError(f"{option}: {text!r} is not a list of numbers") from exc
-    if len(values) != n:
-        raise ConfigError(f"{option}: expected {n} numbers, got {len(values)}")
-    return values
 
 
 def _report(stats: CaptureStats, out: Path) -> None:
     if stats.frames_dropped:
         warn(f"{stats.frames_dropped} frames dropped: the writer fell behind the camera")
-    echo(
-        f"capture: {stats.frames_written} frames, {stats.joint_samples} joint samples, "
-        f"{stats.frames_dropped} dropped, {stats.device_gaps} device gaps, {stats.seconds:.1f} s -> {out}"
+    result_line(
+        "capture",
+        f"{stats.frames_written} frames, {stats.joint_samples} joint samples, "
+        f"{stats.frames_dropped} dropped, {stats.device_gaps} device gaps, {stats.seconds:.1f} s",
+        out,
     )
 
 
 def _sim(out: Path, fmt: Format, trajectory: JointTrajectory | None, opts: dict[str, Any]) -> None:
-    width, height = _resolution(opts["resolution"])
+    import numpy as np
+
+    from cellscan.recordings.sim.cell import KinematicErrors
+    from cellscan.recordings.sim.depth_camera import DepthNoiseModel
+    from cellscan.recordings.sim.scan import SimScanSpec, simulate_capture
+
+    width, height = opts["resolution"]
     noise = DepthNoiseModel.preset(opts["noise"])
     errors = KinematicErrors(
-        joint_offsets_rad=_numbers(opts["joint_offsets"], 6, "--joint-offsets"),
-        link_length_errors_m=_numbers(opts["link_errors"], 6, "--link-errors"),
+        joint_offsets_rad=opts["joint_offsets"] or (0.0,) * 6,
+        link_length_errors_m=opts["link_errors"] or (0.0,) * 6,
         time_offset_s=opts["time_offset"],
     )
     spec = SimScanSpec(
@@ -74,7 +58,7 @@ def _sim(out: Path, fmt: Format, trajectory: JointTrajectory | None, opts: dict[
         pace=opts["pace"],
     )
     if opts["hand_eye"]:
-        hand_eye = np.array(parse_transform(opts["hand_eye"], "--hand-eye")).reshape(4, 4)
+        hand_eye = np.array(opts["hand_eye"]).reshape(4, 4)
         spec = dataclasses.replace(spec, flange_T_camera=hand_eye)
     with progress_bar("capture") as progress:
         stats, truth = simulate_capture(
@@ -86,10 +70,12 @@ def _sim(out: Path, fmt: Format, trajectory: JointTrajectory | None, opts: dict[
             on_frame=lambda s: progress(s.frames_written, s.frames_written),
         )
     _report(stats, out)
-    echo(f"truth:   {truth}")
+    result_line("truth", "the simulator's ground truth", truth)
 
 
 def _real_drivers(camera: Source, robot: Source, opts: dict[str, Any]) -> tuple[CameraDriver, RobotDriver]:
+    from cellscan.pipeline.errors import ConfigError
+
     if camera == "replay" and robot == "replay":
         from cellscan.recordings.drivers.replay import ReplayCamera, ReplayClock, ReplayRobot
 
@@ -101,7 +87,7 @@ def _real_drivers(camera: Source, robot: Source, opts: dict[str, Any]) -> tuple[
         from cellscan.recordings.drivers.abb import AbbConfig, AbbRobot
         from cellscan.recordings.drivers.realsense import RealSenseCamera, RealSenseConfig
 
-        width, height = _resolution(opts["resolution"])
+        width, height = opts["resolution"]
         cam = RealSenseCamera(RealSenseConfig(width=width, height=height, fps=int(opts["fps"])))
         return cam, AbbRobot(AbbConfig(rws_url=opts["robot_url"]))
     raise ConfigError(
@@ -118,15 +104,21 @@ def _hardware(
     robot: Source,
     opts: dict[str, Any],
 ) -> None:
+    import numpy as np
+
+    from cellscan.pipeline.errors import ConfigError
+    from cellscan.recordings.drivers.capture import CaptureSettings, capture
+    from cellscan.recordings.formats.writer import RecordingWriter
+    from cellscan.recordings.models.robot import RobotModel
+    from cellscan.recordings.models.trajectory import JointTrajectory
+
     cam, arm = _real_drivers(camera, robot, opts)
     model = RobotModel.builtin()
     if trajectory is None:
         if camera != "replay":
             raise ConfigError("--trajectory is required with real drivers")
         trajectory = JointTrajectory(model.joint_names, np.array([0.0, 1.0]), np.zeros((2, 6)))
-    hand_eye = (
-        np.array(parse_transform(opts["hand_eye"], "--hand-eye")).reshape(4, 4) if opts["hand_eye"] else None
-    )
+    hand_eye = np.array(opts["hand_eye"]).reshape(4, 4) if opts["hand_eye"] else None
     settings = CaptureSettings(
         queue_size=opts["queue"], drop_when_full=opts["pace"] != "fast", flange_T_camera=hand_eye
     )
@@ -174,7 +166,7 @@ def _hardware(
 @click.option(
     "--format",
     "fmt",
-    type=click.Choice(get_args(Format)),
+    type=click.Choice(FORMATS),
     default="ros2-mcap",
     show_default=True,
     help="Recording format.",
@@ -184,24 +176,28 @@ def _hardware(
 )
 @click.option(
     "--kind",
-    type=click.Choice(["arc", "raster", "calibration"]),
+    type=click.Choice(KINDS),
     default="arc",
     show_default=True,
     help="Scripted trajectory.",
 )
 @click.option(
-    "--resolution", default="848x480", show_default=True, help="Depth resolution (848x480 or 1280x720)."
+    "--resolution",
+    type=RESOLUTION,
+    default="848x480",
+    show_default=True,
+    help="Depth resolution (848x480 or 1280x720).",
 )
 @click.option("--fps", type=float, default=30.0, show_default=True, help="Camera frame rate.")
 @click.option(
     "--noise",
-    type=click.Choice(["d415", "paper", "exact"]),
+    type=click.Choice(PRESETS),
     default="d415",
     show_default=True,
     help="Simulated depth noise preset.",
 )
-@click.option("--joint-offsets", help="Simulated joint offsets, 6 numbers (rad).")
-@click.option("--link-errors", help="Simulated link-length errors, 6 numbers (m).")
+@click.option("--joint-offsets", type=FloatVector(6, "rad"), help="Simulated joint offsets, 6 numbers (rad).")
+@click.option("--link-errors", type=FloatVector(6, "m"), help="Simulated link-length errors, 6 numbers (m).")
 @click.option(
     "--time-offset",
     type=float,
@@ -210,11 +206,13 @@ def _hardware(
     help="Simulated robot-minus-camera clock offset (s).",
 )
 @click.option(
-    "--hand-eye", help="flange_T_camera: 'x,y,z,roll,pitch,yaw' (sim truth / written to /tf_static)."
+    "--hand-eye",
+    type=TRANSFORM,
+    help="flange_T_camera: 'x,y,z,roll,pitch,yaw' (sim truth / written to /tf_static).",
 )
 @click.option(
     "--pace",
-    type=click.Choice(["fast", "realtime"]),
+    type=click.Choice(PACES),
     default="fast",
     show_default=True,
     help="Sim/replay pacing.",
@@ -248,6 +246,8 @@ def capture_command(
       cellscan capture -o calib.mcap --format mcap-ros2 --scene table --kind calibration
       cellscan capture -o copy.bag --format ros1 --camera replay --robot replay --replay scan_a
     """
+    from cellscan.recordings.models.trajectory import JointTrajectory
+
     traj = JointTrajectory.read(trajectory) if trajectory else None
     if camera == "sim" and robot == "sim":
         _sim(out, fmt, traj, opts)

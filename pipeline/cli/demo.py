@@ -4,38 +4,40 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Literal, get_args
 
 import click
 
 from cellscan.pipeline.cli.options import echo, library_errors, workspace_option
-from cellscan.pipeline.demo import run_demo
-from cellscan.recordings.sim.depth_camera import DepthNoiseModel
-from cellscan.recordings.sim.scan import SimScanSpec
-
-Preset = Literal["d415", "paper", "exact"]
+from cellscan.pipeline.cli.types import RESOLUTION
+from cellscan.recordings.sim.choices import PRESETS, SCENES, PresetName
 
 
-@click.command()
+@click.command("demo")
 @workspace_option
-@click.option("--scene", default="part_a", show_default=True, help="Simulated part.")
+@click.option(
+    "--scene", type=click.Choice(SCENES), default="part_a", show_default=True, help="Simulated part."
+)
 @click.option(
     "--frames", default=150, show_default=True, help="Frames to simulate (30 fps); 0: the whole scan."
 )
-@click.option("--resolution", default="848x480", show_default=True, help="Depth resolution.")
-@click.option(
-    "--noise", type=click.Choice(get_args(Preset)), default="d415", show_default=True, help="Depth noise."
-)
+@click.option("--resolution", type=RESOLUTION, default="848x480", show_default=True, help="Depth resolution.")
+@click.option("--noise", type=click.Choice(PRESETS), default="d415", show_default=True, help="Depth noise.")
 @click.option("--seed", default=0, show_default=True, help="Noise seed.")
 @library_errors
-def demo(ws: Path, scene: str, frames: int, resolution: str, noise: Preset, seed: int) -> None:
+def demo_command(
+    ws: Path, scene: str, frames: int, resolution: tuple[int, int], noise: PresetName, seed: int
+) -> None:
     """Simulate a scan of a part, run every stage on it, and check the result against the truth.
 
     \b
     Example:
       cellscan demo -o demo-ws
     """
-    width, height = (int(v) for v in resolution.split("x"))
+    from cellscan.pipeline.demo import run_demo
+    from cellscan.recordings.sim.depth_camera import DepthNoiseModel
+    from cellscan.recordings.sim.scan import SimScanSpec
+
+    width, height = resolution
     noise_model = DepthNoiseModel.preset(noise)
     spec = SimScanSpec(scene=scene, width=width, height=height, noise=noise_model, seed=seed)
     result = run_demo(ws, spec, frames or None)

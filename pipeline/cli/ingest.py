@@ -4,28 +4,31 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 
 from cellscan.pipeline.cli.options import (
     config_option,
-    echo,
     force_option,
     library_errors,
+    print_result,
     progress_bar,
     recording_argument,
-    warn,
     workspace_option,
 )
-from cellscan.pipeline.config import CellConfig, load_config, parse_transform
-from cellscan.pipeline.runner import StageRun, run_stage
-from cellscan.recordings.formats.topics import TopicOverrides
-from cellscan.stages.ingest import IngestSettings
+from cellscan.pipeline.cli.types import TRANSFORM
+
+if TYPE_CHECKING:
+    from cellscan.pipeline.config import CellConfig
+    from cellscan.pipeline.runner import StageRun
+    from cellscan.stages.ingest import IngestSettings
 
 
 def settings_from(config: CellConfig, **cli: Any) -> IngestSettings:
     """Merge the cell configuration with command-line values (the command line wins)."""
+    from cellscan.recordings.formats.topics import TopicOverrides
+
     base = config.ingest
     topics = TopicOverrides(
         depth=cli.get("depth_topic") or base.topics.depth,
@@ -38,31 +41,23 @@ def settings_from(config: CellConfig, **cli: Any) -> IngestSettings:
         "urdf": cli.get("urdf"),
         "base_frame": cli.get("base_frame"),
         "flange_frame": cli.get("flange_frame"),
+        "flange_T_camera": cli.get("flange_T_camera"),
     }
-    if cli.get("flange_T_camera"):
-        given["flange_T_camera"] = parse_transform(cli["flange_T_camera"], "--flange-T-camera")
     return dataclasses.replace(base, topics=topics, **{k: v for k, v in given.items() if v is not None})
 
 
-def report(run: StageRun, ws: Path) -> None:
-    """Print what a stage run did, with its warnings."""
-    manifest = run.manifest
-    if run.skipped:
-        echo(f"{run.stage}: up to date in {ws / run.stage} (use --force to rerun)")
-        return
-    for warning in manifest.get("warnings", []):
-        warn(warning)
-    for note in manifest.get("notes", []):
-        echo(f"note: {note}")
-    c = manifest["counts"]
-    echo(
-        f"ingest: {c['frames']} frames {c['width']}x{c['height']} (depth scale {c['depth_scale']:.6g} m from "
+def print_ingest(run: StageRun, ws: Path) -> None:
+    """Print what an ingest run wrote, with its warnings and notes."""
+    c = run.manifest["counts"]
+    wrote = (
+        f"{c['frames']} frames {c['width']}x{c['height']} (depth scale {c['depth_scale']:.6g} m from "
         f"{c['depth_scale_source']}), {c['joint_samples']} joint samples, {c['poses']} poses, "
-        f"{manifest['seconds']:.1f} s -> {ws / run.stage}"
+        f"{run.manifest['seconds']:.1f} s"
     )
+    print_result(run, wrote, ws / run.stage)
 
 
-@click.command()
+@click.command("ingest")
 @recording_argument
 @workspace_option
 @config_option
@@ -77,11 +72,12 @@ def report(run: StageRun, ws: Path) -> None:
 @click.option(
     "--flange-T-camera",
     "flange_T_camera",
+    type=TRANSFORM,
     help="Hand-eye to the depth optical frame: 'x,y,z,roll,pitch,yaw' or 'x,y,z,qx,qy,qz,qw' (m, rad).",
 )
 @force_option
 @library_errors
-def ingest(recording: Path, ws: Path, config: Path | None, force: bool, **cli: Any) -> None:
+def ingest_command(recording: Path, ws: Path, config: Path | None, force: bool, **cli: Any) -> None:
     """Read RECORDING into WS/ingest/: frames, camera, joints and poses.
 
     RECORDING is a ROS 1 bag, a ROS 2 bag folder (MCAP or sqlite3), an MCAP file or a realsense-viewer
@@ -93,7 +89,10 @@ def ingest(recording: Path, ws: Path, config: Path | None, force: bool, **cli: A
       cellscan ingest scan.mcap -o ws
       cellscan ingest scan_bag/ -o ws --flange-T-camera 0.05,0,0.08,0,-1.5708,0
     """
+    from cellscan.pipeline.config import load_config
+    from cellscan.pipeline.runner import run_stage
+
     settings = settings_from(load_config(config), **cli)
     with progress_bar("ingest") as progress:
         run = run_stage(ws, "ingest", settings, {"recording": recording}, force=force, progress=progress)
-    report(run, ws)
+    print_ingest(run, ws)

@@ -5,14 +5,14 @@ from __future__ import annotations
 import json
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 
 from cellscan.pipeline.cli.options import library_errors, recording_argument
-from cellscan.recordings.formats.errors import RecordingContentError
-from cellscan.recordings.formats.reader import Recording, open_recording
-from cellscan.recordings.formats.topics import TopicOverrides, choose_topics
+
+if TYPE_CHECKING:
+    from cellscan.recordings.formats.reader import Recording
 
 EPOCH_2000_NS = 946_684_800 * 10**9  # stamps before this are a device clock, not wall time
 
@@ -25,6 +25,9 @@ def _time(ns: int) -> str:
 
 def describe(rec: Recording, verify: bool) -> dict[str, Any]:
     """Describe a recording as a JSON-ready dict."""
+    from cellscan.recordings.formats.errors import RecordingContentError
+    from cellscan.recordings.formats.topics import TopicOverrides, choose_topics
+
     read = rec.count(rec.topics) if verify else {}
     topics = [
         {"topic": t.name, "type": t.msgtype, "count": t.count, **({"read": read[t.name]} if verify else {})}
@@ -68,12 +71,12 @@ def _print(info: dict[str, Any]) -> None:
         click.echo(f"note: {note}")
 
 
-@click.command()
+@click.command("inspect")
 @recording_argument
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
 @click.option("--verify", is_flag=True, help="Read every message and compare with the index counts.")
 @library_errors
-def inspect(recording: Path, as_json: bool, verify: bool) -> None:
+def inspect_command(recording: Path, as_json: bool, verify: bool) -> None:
     """Show RECORDING's topics, types, counts, time span, and what ingest would use.
 
     \b
@@ -81,6 +84,8 @@ def inspect(recording: Path, as_json: bool, verify: bool) -> None:
       cellscan inspect scan.bag
       cellscan inspect rosbag2_folder/ --verify --json
     """
+    from cellscan.recordings.formats.reader import open_recording
+
     with open_recording(recording) as rec:
         info = describe(rec, verify)
     if as_json:

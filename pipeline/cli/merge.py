@@ -4,42 +4,41 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 
 from cellscan.pipeline.cli.options import (
-    echo,
     force_option,
     library_errors,
+    print_result,
     progress_bar,
-    warn,
     workspace_option,
 )
-from cellscan.pipeline.config import parse_transform
-from cellscan.pipeline.errors import ConfigError
-from cellscan.pipeline.runner import run_stage
-from cellscan.stages.merge import METHODS, CylinderSettings, FollowSettings, MergeSettings
+from cellscan.pipeline.cli.types import BOX, TRANSFORM
+from cellscan.recordings.drivers.choices import REPLAY_PACES, ReplayPace
+from cellscan.stages.merge.choices import GATES, METHODS, NEIGHBOURS
 
-
-def _bbox(text: str | None) -> tuple[tuple[float, float, float] | None, tuple[float, float, float] | None]:
-    if text is None:
-        return None, None
-    try:
-        v = [float(x) for x in text.replace(",", " ").split()]
-    except ValueError as exc:
-        raise ConfigError(f"--bbox: {text!r} is not a list of numbers") from exc
-    if len(v) != 6 or not all(a < b for a, b in zip(v[:3], v[3:], strict=True)):
-        raise ConfigError("--bbox: expected xmin,ymin,zmin,xmax,ymax,zmax (m) with each min below its max")
-    return (v[0], v[1], v[2]), (v[3], v[4], v[5])
+if TYPE_CHECKING:
+    from cellscan.pipeline.runner import StageRun
+    from cellscan.stages.merge import MergeSettings
 
 
 def settings_from(opts: dict[str, Any]) -> MergeSettings:
     """Merge settings from the command-line options (unset ones keep the defaults)."""
-    lo, hi = _bbox(opts.pop("bbox", None))
+    from cellscan.stages.merge import CylinderSettings, MergeSettings
+
+    lo, hi = opts.pop("bbox", None) or (None, None)
     method = opts.pop("method")
     given = {k: v for k, v in opts.items() if v is not None}
     return MergeSettings(method, dataclasses.replace(CylinderSettings(), bbox_min=lo, bbox_max=hi, **given))
+
+
+def print_merge(run: StageRun, ws: Path) -> None:
+    """Print what a merge run wrote, with its warnings."""
+    c = run.manifest["counts"]
+    wrote = f"{c['frames']} frames -> {c['points']} points, {c['frames_per_second']} frames/s"
+    print_result(run, wrote, ws / "merge" / "cloud.ply", label=f"merge ({c['method']})")
 
 
 @click.command("merge")
@@ -96,17 +95,19 @@ def settings_from(opts: dict[str, Any]) -> MergeSettings:
 )
 @click.option("--min-observations", type=int, help="Leave out voxels with fewer accepted points [1].")
 @click.option(
-    "--bbox", help="Bounding box xmin,ymin,zmin,xmax,ymax,zmax in m (base frame); points outside are dropped."
+    "--bbox",
+    type=BOX,
+    help="Bounding box xmin,ymin,zmin,xmax,ymax,zmax in m (base frame); points outside are dropped.",
 )
 @click.option("--threads", type=int, help="Frames merged in parallel [2].")
 @click.option(
     "--neighbours",
-    type=click.Choice(["axis", "cylinder"]),
+    type=click.Choice(NEIGHBOURS),
     help="N_i: the voxels on a voxel's axis (paper) or all its cylinder reaches (exact, slower) [axis].",
 )
 @click.option(
     "--gate",
-    type=click.Choice(["hybrid", "point", "ray"]),
+    type=click.Choice(GATES),
     help="Which points a voxel's cylinder takes: those within r of its axis (point, the paper's rule), "
     "those whose pixel ray meets its plane within --ray-radius (ray), or ray where the spread exceeds 2 r "
     "[hybrid].",
@@ -118,7 +119,7 @@ def settings_from(opts: dict[str, Any]) -> MergeSettings:
 )
 @click.option(
     "--pace",
-    type=click.Choice(["recorded", "fast"]),
+    type=click.Choice(REPLAY_PACES),
     default="recorded",
     show_default=True,
     help="Replay pace with --follow.",
@@ -126,6 +127,7 @@ def settings_from(opts: dict[str, Any]) -> MergeSettings:
 @click.option(
     "--flange-T-camera",
     "flange_T_camera",
+    type=TRANSFORM,
     help="Hand-eye with --follow: 'x,y,z,roll,pitch,yaw' or 'x,y,z,qx,qy,qz,qw' (default: /tf_static).",
 )
 @click.option(
@@ -141,8 +143,8 @@ def merge_command(
     ws: Path,
     force: bool,
     follow: Path | None,
-    pace: str,
-    flange_T_camera: str | None,
+    pace: ReplayPace,
+    flange_T_camera: tuple[float, ...] | None,
     time_offset: float,
     **opts: Any,
 ) -> None:
@@ -158,21 +160,14 @@ def merge_command(
       cellscan merge -o ws
       cellscan merge -o ws-tsdf --method tsdf --voxel 0.002
     """
+    from cellscan.pipeline.runner import run_stage
+    from cellscan.stages.merge import FollowSettings
+
     settings = settings_from(opts)
     if follow is not None:
-        hand_eye = parse_transform(flange_T_camera, "--flange-T-camera") if flange_T_camera else None
-        live = FollowSettings(settings, pace, hand_eye, time_offset)  # type: ignore[arg-type]
+        live = FollowSettings(settings, pace, flange_T_camera, time_offset)
         run = run_stage(ws, "merge-follow", live, {"recording": follow}, force=force)
     else:
         with progress_bar("merge") as progress:
             run = run_stage(ws, "merge", settings, {}, force=force, progress=progress)
-    if run.skipped:
-        echo(f"merge: up to date in {ws / 'merge'} (use --force to rerun)")
-        return
-    for warning in run.manifest["warnings"]:
-        warn(warning)
-    c = run.manifest["counts"]
-    echo(
-        f"merge ({c['method']}): {c['frames']} frames -> {c['points']} points, "
-        f"{c['frames_per_second']} frames/s -> {ws / 'merge' / 'cloud.ply'}"
-    )
+    print_merge(run, ws)

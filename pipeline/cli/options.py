@@ -8,7 +8,7 @@ import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import click
 
@@ -16,6 +16,9 @@ from cellscan.pipeline.errors import PipelineError
 from cellscan.recordings.errors import RecordingError
 from cellscan.reports.errors import ReportsError
 from cellscan.stages.errors import StageError
+
+if TYPE_CHECKING:  # the runner imports every stage; commands import it when they run
+    from cellscan.pipeline.runner import StageRun
 
 F = TypeVar("F", bound=Callable[..., Any])
 LIBRARY_ERRORS = (PipelineError, RecordingError, ReportsError, StageError)
@@ -93,3 +96,32 @@ def echo(message: str) -> None:
 def warn(message: str) -> None:
     """Print a warning to stderr (shown even with -q)."""
     click.secho(f"warning: {message}", fg="yellow", err=True)
+
+
+def result_line(label: str, wrote: str, path: Path | str) -> None:
+    """Print ``<label>: <what was written> -> <path>``, the one shape of a command's result."""
+    echo(f"{label}: {wrote} -> {path}")
+
+
+def print_result(run: StageRun, wrote: str, path: Path, *more: str, label: str | None = None) -> None:
+    """Print a stage's outcome: its warnings and notes, then its result line and any ``more`` lines.
+
+    A stage the runner skipped says so first; its result is still printed, from the manifest it kept, so
+    a rerun still shows what the workspace holds.
+
+    Args:
+        run: What :func:`cellscan.pipeline.runner.run_stage` returned.
+        wrote: What the stage wrote, e.g. ``5 frames 32x24, ...``.
+        path: Where it wrote it.
+        more: Further result lines, printed as they are.
+        label: The line's label (default: the stage's name).
+    """
+    if run.skipped:
+        echo(f"{run.stage}: up to date, skipped (use --force to rerun)")
+    for warning in run.manifest.get("warnings", []):
+        warn(warning)
+    for note in run.manifest.get("notes", []):
+        echo(f"note: {note}")
+    result_line(label or run.stage, wrote, path)
+    for line in more:
+        echo(line)

@@ -4,23 +4,26 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
-import numpy as np
 
 from cellscan.pipeline.cli.options import (
     config_option,
-    echo,
     force_option,
     library_errors,
-    warn,
+    print_result,
+    result_line,
     workspace_option,
 )
-from cellscan.pipeline.config import load_config, parse_transform, transform_from_table
-from cellscan.pipeline.runner import StageRun, run_stage
-from cellscan.reports.compare import compare
-from cellscan.stages.report import ReportSettings
+from cellscan.pipeline.cli.types import TRANSFORM
+
+if TYPE_CHECKING:
+    from cellscan.pipeline.runner import StageRun
+    from cellscan.stages.report import ReportSettings
+
+# base_T_part when neither the cell configuration nor --part-pose gives one (row-major 4x4)
+IDENTITY = (1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0)
 
 reference_option = click.option(
     "--reference",
@@ -31,12 +34,15 @@ reference_option = click.option(
 
 def report_settings(config: Path | None, opts: dict[str, Any]) -> ReportSettings:
     """Report settings from the cell configuration and the command line (the command line wins)."""
+    from cellscan.pipeline.config import load_config, transform_from_table
+    from cellscan.stages.report import ReportSettings
+
     part = load_config(config).part
-    pose = tuple(np.eye(4).ravel().tolist())
+    pose: tuple[float, ...] = IDENTITY
     if "base_T_part" in part:
         pose = transform_from_table(part["base_T_part"], f"{config}: part.base_T_part")
     if opts.get("part_pose"):
-        pose = parse_transform(opts["part_pose"], "--part-pose")
+        pose = opts["part_pose"]
     return ReportSettings(
         base_T_part=pose,
         tolerance_m=opts["tolerance"] / 1e3,
@@ -45,28 +51,32 @@ def report_settings(config: Path | None, opts: dict[str, Any]) -> ReportSettings
     )
 
 
-def show(run: StageRun, ws: Path) -> None:
-    """Print the report's headline."""
+def print_report(run: StageRun, ws: Path) -> None:
+    """Print the report's headline, with its warnings."""
     summary = json.loads((ws / "report" / "summary.json").read_text())
-    for warning in run.manifest.get("warnings", []):
-        warn(warning)
     verdict = "PASS" if summary["pass"] else "FAIL"
-    echo(
-        f"report: {verdict} at ±{summary['tolerance_mm']:.3f} mm "
+    wrote = (
+        f"{verdict} at ±{summary['tolerance_mm']:.3f} mm "
         f"({summary['within_tolerance'] * 100:.1f} % within); "
         f"mean {summary['mean_mm']:+.3f} mm, RMS {summary['rms_mm']:.3f} mm, p95 {summary['p95_mm']:.3f} mm, "
         f"max {summary['max_mm']:.3f} mm over {summary['points']} points ({summary['no_data']} no data), "
-        f"coverage {summary['coverage'] * 100:.1f} % -> {ws / 'report'}"
+        f"coverage {summary['coverage'] * 100:.1f} %"
     )
+    more = []
     if "best_fit" in summary:
         fit = summary["best_fit"]
-        echo(
+        more.append(
             f"best fit: mean {fit['mean_mm']:+.3f} mm, RMS {fit['rms_mm']:.3f} mm, max {fit['max_mm']:.3f} mm"
         )
+    print_result(run, wrote, ws / "report", *more)
 
 
 report_options = [
-    click.option("--part-pose", help="base_T_part: 'x,y,z,roll,pitch,yaw' or 'x,y,z,qx,qy,qz,qw' (m, rad)."),
+    click.option(
+        "--part-pose",
+        type=TRANSFORM,
+        help="base_T_part: 'x,y,z,roll,pitch,yaw' or 'x,y,z,qx,qy,qz,qw' (m, rad).",
+    ),
     click.option("--tolerance", type=float, default=0.5, show_default=True, help="Tolerance band, ± mm."),
     click.option(
         "--max-distance",
@@ -119,10 +129,14 @@ def report_command(
       cellscan report -o cmp --compare ws-cylinder --compare ws-tsdf --compare ws-b3
     """
     if compare_with:
+        from cellscan.reports.compare import compare
+
         page = compare(list(compare_with), ws)
-        echo(f"compare: {len(compare_with)} runs side by side -> {page}")
+        result_line("compare", f"{len(compare_with)} runs side by side", page)
         return
     if reference is None:
         raise click.UsageError("--reference is required (unless --compare is given)")
+    from cellscan.pipeline.runner import run_stage
+
     run = run_stage(ws, "report", report_settings(config, opts), {"reference": reference}, force=force)
-    show(run, ws)
+    print_report(run, ws)

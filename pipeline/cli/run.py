@@ -7,20 +7,16 @@ from typing import Any
 
 import click
 
-from cellscan.pipeline.cli.ingest import report as report_ingest
-from cellscan.pipeline.cli.ingest import settings_from
+from cellscan.pipeline.cli.ingest import print_ingest, settings_from
+from cellscan.pipeline.cli.merge import print_merge
 from cellscan.pipeline.cli.options import (
     config_option,
-    echo,
     force_option,
     library_errors,
     recording_argument,
     workspace_option,
 )
-from cellscan.pipeline.cli.report import reference_option, report_settings, show, with_report_options
-from cellscan.pipeline.config import load_config
-from cellscan.pipeline.runner import run_stage
-from cellscan.stages.merge import MergeSettings
+from cellscan.pipeline.cli.report import print_report, reference_option, report_settings, with_report_options
 
 
 @click.command("run")
@@ -40,6 +36,10 @@ def run_command(
     Example:
       cellscan run scan_a -o ws --reference part_a.stl --part-pose 1.1,0,0,0,0,0
     """
+    from cellscan.pipeline.config import load_config
+    from cellscan.pipeline.runner import run_stage
+    from cellscan.stages.merge import MergeSettings
+
     if reference is None:
         raise click.UsageError("--reference is required")
     if reference is None:
@@ -47,8 +47,8 @@ def run_command(
     ingested = run_stage(
         ws, "ingest", settings_from(load_config(config)), {"recording": recording}, force=force
     )
-    report_ingest(ingested, ws)
+    print_ingest(ingested, ws)
     merged = run_stage(ws, "merge", MergeSettings(), {}, force=force)
-    echo(f"merge: {merged.manifest['counts']['points']} points -> {ws / 'merge' / 'cloud.ply'}")
+    print_merge(merged, ws)
     reported = run_stage(ws, "report", report_settings(config, opts), {"reference": reference}, force=force)
-    show(reported, ws)
+    print_report(reported, ws)

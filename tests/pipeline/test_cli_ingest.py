@@ -87,10 +87,10 @@ def test_bad_transform_option(tmp_path: Path) -> None:
     result = CliRunner().invoke(
         cli, ["ingest", str(rec), "-o", str(tmp_path / "ws"), "--flange-T-camera", "1,2"]
     )
-    assert result.exit_code == 1
+    assert result.exit_code == 2
     assert (
-        "--flange-T-camera: expected x,y,z,roll,pitch,yaw or x,y,z,qx,qy,qz,qw; got 2 numbers"
-        in result.output
+        "Invalid value for '--flange-T-camera': '1,2': expected x,y,z,roll,pitch,yaw or x,y,z,qx,qy,qz,qw "
+        "(m, rad); got 2 numbers" in result.output
     )
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from cellscan.pipeline.config import load_config, parse_transform
+from cellscan.pipeline.config import load_config
 from cellscan.pipeline.errors import ConfigError
 
 FULL = """
@@ -76,19 +76,3 @@ def test_bad_config_names_file_and_key(tmp_path: Path, text: str, message: str) 
         load_config(path)
     assert str(info.value).startswith(str(path))
     assert "\n" not in str(info.value)
-
-
-def test_parse_transform_rpy_and_quaternion_agree() -> None:
-    q = Rotation.from_euler("xyz", [0.1, 0.2, 0.3]).as_quat()
-    a = parse_transform("1,2,3,0.1,0.2,0.3", "--x")
-    b = parse_transform("1 2 3 " + " ".join(map(str, q)), "--x")
-    np.testing.assert_allclose(a, b, atol=1e-12)
-
-
-def test_parse_transform_errors() -> None:
-    with pytest.raises(
-        ConfigError, match=r"^--x: expected x,y,z,roll,pitch,yaw or x,y,z,qx,qy,qz,qw; got 2 numbers$"
-    ):
-        parse_transform("1,2", "--x")
-    with pytest.raises(ConfigError, match=r"^--x: 'a,b' is not a list of numbers$"):
-        parse_transform("a,b", "--x")

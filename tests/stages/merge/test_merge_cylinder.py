@@ -637,7 +637,7 @@ def test_cli_merge_runs_skips_and_needs_ingest(tmp_path: Path) -> None:
     assert (params["normal_radius_m"], params["min_points"], params["neighbours"]) == (0.016, 5, "cylinder")
     assert (params["gate"], params["ray_radius_m"], params["borrow_normals"]) == ("point", 0.003, True)
     bad = CliRunner().invoke(cli, ["merge", "-o", str(ws), "--bbox", "1,2,3"])
-    assert bad.exit_code == 1 and "--bbox: expected xmin,ymin,zmin,xmax,ymax,zmax" in bad.output
+    assert bad.exit_code == 2 and "'--bbox': '1,2,3': expected xmin,ymin,zmin,xmax,ymax,zmax" in bad.output
     bad = CliRunner().invoke(cli, ["merge", "-o", str(ws), "--ray-radius", "-0.001"])
     assert bad.exit_code == 1
     assert bad.output.strip() == "Error: merge setting ray_radius_m is -0.001; expected a positive value"
