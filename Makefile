@@ -9,6 +9,8 @@ ARGS ?=
 CONFIG_ARG := $(if $(CONFIG),--config $(CONFIG),)
 DEMO_WS ?= demo-ws
 MYPY_SHIM := .mypy_shim
+# The merge kernels' A/B bench compares this tree's speed with this commit's (before their refactor).
+KERNELS_BASE ?= 0931ce8a268d95ab2fd6f0375c0a341569781746
 
 .PHONY: setup test test-fast lint format ingest inspect capture merge report scans scenes demo bench golden clean
 
@@ -93,6 +95,7 @@ bench: setup
 	$(BIN)/python -m tests.bench.ingest_bench --out tests/bench/results/ingest.json
 	$(BIN)/python -m tests.bench.capture_bench --out tests/bench/results/capture.json
 	$(BIN)/python -m tests.bench.merge_bench --out tests/bench/results/merge.json
+	$(BIN)/python -m tests.bench.kernels_ab --base $(KERNELS_BASE) --out tests/bench/results/kernels_ab.json
 	$(BIN)/python -m tests.bench.weights_mc > tests/bench/results/weights_mc.txt
 
 ## golden: regenerate tests/golden/ from tests/data/ (review the diff before committing)

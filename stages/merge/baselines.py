@@ -28,12 +28,11 @@ import open3d as o3d
 
 from cellscan.recordings.models.camera import CameraIntrinsics
 from cellscan.stages.merge.errors import MergeError
+from cellscan.stages.merge.keys import pack_cells, unpack_keys
 from cellscan.stages.merge.source import PosedFrame
 
 o3c = o3d.core
 
-_KEY_BITS = 21  # bits per packed voxel coordinate: +-2^20 voxels, +-2 km at 2 mm
-_KEY_OFFSET = 1 << (_KEY_BITS - 1)
 _BLOCK_RESOLUTION = 16  # voxels per TSDF block edge (Open3D's default and its tutorials' choice)
 _CPU = o3c.Device("CPU:0")
 
@@ -154,7 +153,7 @@ class VoxelAccumulator:
         """
         if len(points) == 0:
             return
-        keys = _pack(np.floor(points / self.voxel_m).astype(np.int64))
+        keys = pack_cells(np.floor(points / self.voxel_m).astype(np.int64), checked=True)
         self._pending.append(_reduce(keys, points, np.ones(len(keys), dtype=np.int64)))
         self._pending_len += len(self._pending[-1][0])
         if self._pending_len >= self.merge_voxels:
@@ -195,19 +194,11 @@ class VoxelAccumulator:
         return int(self._keys.nbytes + self._sums.nbytes + self._counts.nbytes + pending)
 
     def means(self) -> tuple[np.ndarray, np.ndarray]:
-        """The voxel means (M, 3) and point counts (M,), in packed-key order (x, then y, then z)."""
+        """The voxel means (M, 3) and point counts (M,), ordered by x, then y, then z."""
         self.flush()
-        return self._sums / self._counts[:, None], self._counts.copy()
-
-
-def _pack(ijk: np.ndarray) -> np.ndarray:
-    """Pack (N, 3) int64 voxel coordinates into one sortable int64 key each."""
-    shifted = ijk + _KEY_OFFSET
-    if shifted.min() < 0 or shifted.max() >= 1 << _KEY_BITS:
-        raise MergeError(
-            f"a point lies more than {_KEY_OFFSET} voxels from the origin; check the poses and units"
-        )
-    return np.asarray((shifted[:, 0] << (2 * _KEY_BITS)) | (shifted[:, 1] << _KEY_BITS) | shifted[:, 2])
+        # The state is in key order (z, then y, then x): the output keeps its x-major order.
+        order = np.lexsort(unpack_keys(self._keys).T[::-1])
+        return self._sums[order] / self._counts[order, None], self._counts[order]
 
 
 def _reduce(
@@ -271,7 +262,7 @@ def _to_base(points: np.ndarray, base_T_camera: np.ndarray) -> np.ndarray:
     """Optical-frame points to the base frame.
 
     Elementwise on purpose: a BLAS matmul of an (N, 3) array wakes OpenBLAS threads that then spin
-    against Open3D's own threads (the TSDF integration ran 30 % slower with ``points @ R.T``).
+    against Open3D's own threads and slow the TSDF integration down.
     """
     x, y, z = (np.ascontiguousarray(points[:, k], dtype=np.float64) for k in range(3))
     out = np.empty((len(points), 3), dtype=np.float64)

@@ -5,7 +5,7 @@ Frames arrive one by one (offline from ingest artefacts, or live from a driver).
 surface is rather than to each noisy sample: a voxel takes a point only when the voxel's centroid is
 in range of that camera, and points are cut beforehand only at the limits widened by h / 2, the
 gate's reach. (Cutting the samples themselves keeps one tail of the noise at the
-range limits and pulled those surfaces by 0.2-0.6 mm at sigma = 5 mm.) Rounds of ``buffer_s`` seconds
+range limits and pulls those surfaces by 0.2-0.6 mm at sigma = 5 mm.) Rounds of ``buffer_s`` seconds
 of frames (5 s) make up the live buffer:
 
 - while a round fills, each frame's points update the existing voxels at once with the cylinder rule
@@ -62,15 +62,24 @@ from scipy.spatial import cKDTree
 
 from cellscan.recordings.models.camera import CameraIntrinsics
 from cellscan.stages.merge import kernels as k
+from cellscan.stages.merge import layout
 from cellscan.stages.merge.choices import Gate, Neighbours
 from cellscan.stages.merge.errors import MergeError
+from cellscan.stages.merge.keys import unpack_keys
 from cellscan.stages.merge.source import PosedFrame
 
-STAT_COLUMNS = 14
-# count, then weighted: weight, offsets (3), along the normal, its square; then the free-space test's
-# views of the centroid, those that see past it and those that see a surface before it
-# (kernels.RESIDUAL_COLUMN)
-ACC_COLUMNS = 10
+# The kernels' array layouts (``layout``): pending and neighbourhood sums, accumulators, gate rows.
+STAT_COLUMNS = layout.STAT_COLUMNS
+ACC_COLUMNS = layout.ACC_COLUMNS
+GATE_COLUMNS = layout.GATE_COLUMNS
+_CENTROID = slice(layout.GATE_CENTROID, layout.GATE_CENTROID + 3)
+_NORMAL = slice(layout.GATE_NORMAL, layout.GATE_NORMAL + 3)
+_OFFSET = slice(layout.ACC_OFFSET, layout.ACC_OFFSET + 3)
+_FREE_SPACE = slice(layout.RESIDUAL_COLUMN, layout.ACC_COLUMNS)  # the free-space test's columns
+_WEIGHT = slice(layout.PEND_WEIGHT, layout.PEND_WEIGHT + 1)  # kept 2-D, to divide the sums by
+_SUM = slice(layout.PEND_SUM, layout.PEND_SUM + 3)
+_OUTER = slice(layout.PEND_OUTER, layout.PEND_OUTER + 6)
+_VIEW = slice(layout.PEND_VIEW, layout.PEND_VIEW + 3)
 MIN_NEIGHBOURHOOD = 30
 # A voxel is noisy when its points' spread along the normal exceeds this share of the cylinder radius:
 # then noise moves points sideways across the cylinder, and the tests of its one-sided effects count.
@@ -85,10 +94,9 @@ MIN_RESIDUAL_VIEWS = 5  # views of its centroid the free-space test needs to jud
 BORROW_NEIGHBOURS = 8
 BORROW_SPREAD = np.radians(5.0)
 T = TypeVar("T")
-GATE_COLUMNS = 8  # centroid, normal, noisy and ray flags: a voxel's gate in one 64-byte row
 # Frames a thread takes in one kernel call: the voxel, span and pending rows that a band of one
 # frame's pixels loads from memory serve the same band of the others (kernels.accumulate_frames).
-FRAMES_PER_CALL = 8  # 1280x720, 2 threads: 26.3 fps with 4, 28.5 with 8, 26.4 with 16 (interleaved)
+FRAMES_PER_CALL = 8  # the fastest of 4, 8 and 16 frames on the speed bench
 # Cells of the neighbourhood table per normal radius: fine enough that the cells whose centres are
 # within the radius make a fair sphere.
 HOOD_CELLS_PER_RADIUS = 4
@@ -134,7 +142,8 @@ class CylinderSettings:
             voxels along its axis; ``"cylinder"``, every voxel its cylinder passes through. The
             cylinder reaches beside the axis wherever the axis runs off a voxel's centre, so ``axis``
             loses those points, unevenly along a slightly tilted axis (a small bias: 0.01 mm at D415
-            noise, 0.04 mm at sigma = 5 mm on part A); ``cylinder`` keeps them at 1.5x the time.
+            noise, 0.04 mm at sigma = 5 mm on part A); ``cylinder`` keeps them, at the cost of more
+            candidates a point.
         gate: Which points a voxel's cylinder takes. ``"point"``: those within r of its axis and h / 2
             of its plane, the paper's rule. ``"ray"``: those whose pixel's ray meets its plane within
             ``ray_radius_m`` of the centroid, and lie within h / 2 of the plane. ``"hybrid"``: ray
@@ -282,9 +291,7 @@ class CylinderMerge:
         # The image's extent in x/z and y/z, and the pinhole that finds a point's pixel (to probe it).
         image = (rays[:, 0, 0].max(), rays[:, -1, 0].min(), rays[0, :, 1].max(), rays[-1, :, 1].min())
         pinhole = (camera.fx, camera.fy, camera.cx, camera.cy)
-        self.limits = np.array(
-            [settings.min_range_m, settings.max_range_m, *lo, *hi, *image, *pinhole], dtype=np.float64
-        )
+        self.limits = layout.make_limits(settings.min_range_m, settings.max_range_m, lo, hi, image, pinhole)
         self.n_voxels = 0
         self.vkeys, self.vvals = _table(1 << 16)
         # The axis table: each key -> its list of voxels whose cylinder passes through it. Entries are
@@ -327,12 +334,12 @@ class CylinderMerge:
     @property
     def centroid(self) -> np.ndarray:
         """(V, 3) voxel centroids: a view of the gate rows."""
-        return self.gate[:, 0:3]
+        return self.gate[:, _CENTROID]
 
     @property
     def normal(self) -> np.ndarray:
         """(V, 3) voxel normals: a view of the gate rows."""
-        return self.gate[:, 3:6]
+        return self.gate[:, _NORMAL]
 
     # --- streaming ----------------------------------------------------------------------------
 
@@ -547,9 +554,9 @@ class CylinderMerge:
         for start in range(0, len(self.buffer), self.threads):
             self._map_slots(self.buffer[start : start + self.threads], run)
         # Depths need no anchor: the views add as they are, in the threads' fixed order.
-        self.sums[:v, k.RESIDUAL_COLUMN :] += sum(acc[:v, k.RESIDUAL_COLUMN :] for acc in self.acc)
+        self.sums[:v, _FREE_SPACE] += sum(acc[:v, _FREE_SPACE] for acc in self.acc)
         for acc in self.acc:
-            acc[:v, k.RESIDUAL_COLUMN :] = 0.0
+            acc[:v, _FREE_SPACE] = 0.0
 
     def _limits_around(self, first: int) -> np.ndarray:
         """The limits with the box cut to the voxels from ``first`` on, widened by r.
@@ -560,8 +567,9 @@ class CylinderMerge:
         """
         limits = self.limits.copy()
         centroids = self.centroid[first : self.n_voxels]
-        limits[2:5] = np.maximum(limits[2:5], centroids.min(axis=0) - self.s.radius_m)
-        limits[5:8] = np.minimum(limits[5:8], centroids.max(axis=0) + self.s.radius_m)
+        lo, hi = slice(layout.BOX_LO, layout.BOX_LO + 3), slice(layout.BOX_HI, layout.BOX_HI + 3)
+        limits[lo] = np.maximum(limits[lo], centroids.min(axis=0) - self.s.radius_m)
+        limits[hi] = np.minimum(limits[hi], centroids.max(axis=0) + self.s.radius_m)
         return limits
 
     def _apply(self, first: int) -> None:
@@ -573,21 +581,22 @@ class CylinderMerge:
         # The kernel sums offsets from the gate centre c; the voxel's sums are kept from its anchor a.
         shift = self.centroid[block] - self.anchor[block]
         along = np.einsum("ij,ij->i", shift, self.normal[block])
-        weight, s = total[:, 1], total[:, 5]
+        weight, s = total[:, layout.ACC_WEIGHT], total[:, layout.ACC_ALONG]
         sums = self.sums[block]
-        sums[:, 0] += total[:, 0]
-        sums[:, 1] += weight
-        sums[:, 2:5] += total[:, 2:5] + weight[:, None] * shift
-        sums[:, 5] += s + weight * along
-        sums[:, 6] += total[:, 6] + 2.0 * along * s + weight * along**2
-        seen = sums[:, 1] > 0
-        self.centroid[block][seen] = self.anchor[block][seen] + sums[seen, 2:5] / sums[seen, 1:2]
+        sums[:, layout.ACC_COUNT] += total[:, layout.ACC_COUNT]
+        sums[:, layout.ACC_WEIGHT] += weight
+        sums[:, _OFFSET] += total[:, _OFFSET] + weight[:, None] * shift
+        sums[:, layout.ACC_ALONG] += s + weight * along
+        sums[:, layout.ACC_ALONG2] += total[:, layout.ACC_ALONG2] + 2.0 * along * s + weight * along**2
+        seen = sums[:, layout.ACC_WEIGHT] > 0
+        weights = sums[seen, layout.ACC_WEIGHT : layout.ACC_WEIGHT + 1]
+        self.centroid[block][seen] = self.anchor[block][seen] + sums[seen, _OFFSET] / weights
         # Once enough points are in, their own spread says whether the voxel is noisy: the start's
         # guess came from a whole neighbourhood, whose spread also holds curvature and edges.
-        known = np.flatnonzero(sums[:, 0] >= MIN_SPREAD_POINTS)
+        known = np.flatnonzero(sums[:, layout.ACC_COUNT] >= MIN_SPREAD_POINTS)
         _, variance = _along_normal(sums[known])
-        self.gate[first + known, k.NOISY_COLUMN] = variance > (NOISY * self.s.radius_m) ** 2
-        self.gate[first + known, k.RAY_COLUMN] = variance > (RAY_SPREAD * self.s.radius_m) ** 2
+        self.gate[first + known, layout.NOISY_COLUMN] = variance > (NOISY * self.s.radius_m) ** 2
+        self.gate[first + known, layout.RAY_COLUMN] = variance > (RAY_SPREAD * self.s.radius_m) ** 2
         for acc in self.acc:
             acc[first : self.n_voxels] = 0.0
 
@@ -609,7 +618,9 @@ class CylinderMerge:
         self._remember(keys, stats)
         hood = self._hood(keys, np.zeros((0, 3)), np.zeros((0, 3)))
         # A normal from a handful of points is noise: ask for a real neighbourhood.
-        ok = (stats[:, k.STRICT_COLUMN] >= self.s.min_points) & (hood[:, 0] >= MIN_NEIGHBOURHOOD)
+        ok = (stats[:, layout.STRICT_COLUMN] >= self.s.min_points) & (
+            hood[:, layout.PEND_WEIGHT] >= MIN_NEIGHBOURHOOD
+        )
         keys, stats, hood = keys[ok], stats[ok], hood[ok]
         normal, least, flat = _normals(hood)
         if self.s.borrow_normals:
@@ -618,11 +629,11 @@ class CylinderMerge:
         if not len(keys):
             return
         corner = _corners(keys) * self.s.voxel_m
-        own = stats[:, 1:4] / stats[:, 0:1]
+        own = stats[:, _SUM] / stats[:, _WEIGHT]
         # Start the centroid on the plane fitted to the neighbourhood, not at the mean of the voxel's own
         # points: noise puts those a layer above or below the surface, and a gate centred there would
         # cut one tail of the noise and bias the voxel for good.
-        start = own - np.einsum("ij,ij->i", own - hood[:, 1:4] / hood[:, 0:1], normal)[:, None] * normal
+        start = own - np.einsum("ij,ij->i", own - hood[:, _SUM] / hood[:, _WEIGHT], normal)[:, None] * normal
         noisy = np.sqrt(least) > NOISY * self.s.radius_m
         self._recentre(keys, own, start, normal, noisy)
         centroid = corner + start
@@ -665,7 +676,7 @@ class CylinderMerge:
         lonely = np.flatnonzero(~flat)
         if not len(lonely):
             return
-        position = _corners(keys) * self.s.voxel_m + stats[:, 1:4] / stats[:, 0:1]
+        position = _corners(keys) * self.s.voxel_m + stats[:, _SUM] / stats[:, _WEIGHT]
         have = self.active[: self.n_voxels]
         donors = np.concatenate([position[flat], self.centroid[: self.n_voxels][have]])
         donor_normal = np.concatenate([normal[flat], self.normal[: self.n_voxels][have]])
@@ -697,10 +708,10 @@ class CylinderMerge:
         """
         again = np.flatnonzero(noisy)
         hood = self._hood(keys[again], start[again], normal[again])
-        enough = hood[:, 0] >= MIN_NEIGHBOURHOOD
+        enough = hood[:, layout.PEND_WEIGHT] >= MIN_NEIGHBOURHOOD
         again, hood = again[enough], hood[enough]
         n, point = normal[again], own[again]
-        start[again] = point - np.einsum("ij,ij->i", point - hood[:, 1:4] / hood[:, 0:1], n)[:, None] * n
+        start[again] = point - np.einsum("ij,ij->i", point - hood[:, _SUM] / hood[:, _WEIGHT], n)[:, None] * n
         self.counts["recentred"] = self.counts.get("recentred", 0) + len(again)
 
     def _hood(self, keys: np.ndarray, centres: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -745,8 +756,8 @@ class CylinderMerge:
         block = slice(first, first + count)
         self.keys[block], self.centroid[block], self.anchor[block] = keys, centroid, centroid
         self.normal[block], self.active[block] = normal, True
-        self.gate[block, k.NOISY_COLUMN] = noisy
-        self.gate[block, k.RAY_COLUMN] = spread > RAY_SPREAD * self.s.radius_m
+        self.gate[block, layout.NOISY_COLUMN] = noisy
+        self.gate[block, layout.RAY_COLUMN] = spread > RAY_SPREAD * self.s.radius_m
         self.n_voxels = first + count
         k.insert_all(self.vkeys, self.vvals, keys, first)
         all_strength = np.zeros(self.n_voxels)
@@ -790,7 +801,7 @@ class CylinderMerge:
             size = max(end, 2 * len(self.entry_list))
             self.entry_list, self.entry_voxel = _grown(self.entry_list, size), _grown(self.entry_voxel, size)
         ids = self.entry_list[self.n_links : end]
-        # Room for every key at once: doubling as it filled rehashed the table three times a round.
+        # Room for every key at once: doubling as it fills would rehash the table several times a round.
         if 2 * (self.n_lists + len(keys)) > len(self.akeys):
             self.akeys, self.aids = _rehashed(self.akeys, self.aids, 2 * (self.n_lists + len(keys)))
         self.n_lists = k.register_keys(keys, self.akeys, self.aids, self.n_lists, ids)
@@ -827,18 +838,18 @@ class CylinderMerge:
         behind their plane).
         """
         sums = self.sums[:v]
-        views = sums[:, k.RESIDUAL_COLUMN]
-        off = np.maximum(sums[:, k.RESIDUAL_COLUMN + 1], sums[:, k.RESIDUAL_COLUMN + 2])
+        views = sums[:, layout.RESIDUAL_COLUMN]
+        off = np.maximum(sums[:, layout.SEEN_PAST_COLUMN], sums[:, layout.SEEN_BEFORE_COLUMN])
         return np.asarray((views >= MIN_RESIDUAL_VIEWS) & (2 * off > views))
 
     def cloud(self) -> VoxelCloud:
         """The merged cloud of the voxels seen so far."""
         v = self.n_voxels
         sums = self.sums[:v]
-        keep = self.active[:v] & (sums[:, 0] >= max(1, self.s.min_observations))
+        keep = self.active[:v] & (sums[:, layout.ACC_COUNT] >= max(1, self.s.min_observations))
         seen_through = keep & self._seen_through(v)
         keep &= ~seen_through
-        n = sums[keep, 0]
+        n = sums[keep, layout.ACC_COUNT]
         _, variance = _along_normal(sums[keep])
         spread = np.sqrt(np.maximum(variance, 0.0) * n / np.maximum(n - 1, 1))
         spread[n < 2] = np.nan
@@ -878,20 +889,21 @@ def _lists_of(keys: np.ndarray, owners: np.ndarray) -> AxisLists:
 
 def _along_normal(sums: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Weighted mean and variance of the accepted points' offsets along the normal, per row of sums."""
-    mean = sums[:, 5] / sums[:, 1]
-    return mean, sums[:, 6] / sums[:, 1] - mean**2
+    weight = sums[:, layout.ACC_WEIGHT]
+    mean = sums[:, layout.ACC_ALONG] / weight
+    return mean, sums[:, layout.ACC_ALONG2] / weight - mean**2
 
 
 def _corners(keys: np.ndarray) -> np.ndarray:
     """Integer voxel coordinates of packed keys, (N, 3)."""
-    return np.column_stack([((keys >> shift) & k.MASK) - k.BIAS for shift in (0, 21, 42)]).astype(np.float64)
+    return unpack_keys(keys).astype(np.float64)
 
 
 def _covariances(hood: np.ndarray) -> np.ndarray:
     """(N, 3, 3) covariances of the points of neighbourhood sums."""
-    n = hood[:, 0]
-    mean = hood[:, 1:4] / n[:, None]
-    upper = hood[:, 4:10] / n[:, None]
+    n = hood[:, layout.PEND_WEIGHT]
+    mean = hood[:, _SUM] / n[:, None]
+    upper = hood[:, _OUTER] / n[:, None]
     cov = np.empty((len(n), 3, 3))
     index = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
     for col, (a, b) in enumerate(index):
@@ -903,7 +915,7 @@ def _normals(hood: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Normals from neighbourhood sums (to the cameras), the variance along them, which are defined."""
     values, vectors = np.linalg.eigh(_covariances(hood))
     normal = vectors[:, :, 0]  # eigh sorts ascending: the direction of least spread
-    flip = np.einsum("ij,ij->i", normal, hood[:, 10:13]) < 0
+    flip = np.einsum("ij,ij->i", normal, hood[:, _VIEW]) < 0
     normal[flip] *= -1.0
     # A patch must be flatter than it is wide for its normal to mean anything.
     flat = values[:, 0] < 0.5 * values[:, 1]

@@ -10,31 +10,72 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from cellscan.stages.merge.keys import COORD_BITS, X_SHIFT, Y_SHIFT, Z_SHIFT, pack, unpack
+from cellscan.stages.merge.layout import (
+    ACC_ALONG,
+    ACC_ALONG2,
+    ACC_COUNT,
+    ACC_DX,
+    ACC_DY,
+    ACC_DZ,
+    ACC_WEIGHT,
+    BOX_X_MAX,
+    BOX_X_MIN,
+    BOX_Y_MAX,
+    BOX_Y_MIN,
+    BOX_Z_MAX,
+    BOX_Z_MIN,
+    CX,
+    CY,
+    FX,
+    FY,
+    GATE_CENTROID,
+    GATE_NORMAL,
+    GATE_NX,
+    GATE_NY,
+    GATE_NZ,
+    GATE_X,
+    GATE_Y,
+    GATE_Z,
+    IMAGE_X_MAX,
+    IMAGE_X_MIN,
+    IMAGE_Y_MAX,
+    IMAGE_Y_MIN,
+    NOISY_COLUMN,
+    PEND_VIEW,
+    PEND_VIEW_X,
+    PEND_VIEW_Y,
+    PEND_VIEW_Z,
+    PEND_WEIGHT,
+    PEND_X,
+    PEND_XX,
+    PEND_XY,
+    PEND_XZ,
+    PEND_Y,
+    PEND_YY,
+    PEND_YZ,
+    PEND_Z,
+    PEND_ZZ,
+    RANGE_MAX,
+    RANGE_MIN,
+    RAY_COLUMN,
+    RESIDUAL_COLUMN,
+    SEEN_BEFORE_COLUMN,
+    SEEN_PAST_COLUMN,
+    STRICT_COLUMN,
+)
+
 # OpenMP first (libgomp is installed for open3d): numba's default tries TBB first and warns on the
 # older TBB that ships with some systems.
 nb.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]  # type: ignore[attr-defined]
 
 EMPTY = np.int64(-1)
-NOISY_COLUMN = 6  # gate: 1.0 where the voxel is noisy (its points spread along the normal beyond r)
-RAY_COLUMN = 7  # gate: 1.0 where gate="hybrid" gives the voxel the ray rule (spread beyond 2 r)
-# accumulator: the free-space test's views of a centroid, then those of them that saw a surface more
-# than free_space_m beyond it, then those that saw one more than free_space_m before it
-RESIDUAL_COLUMN = 7
 MAX_WEIGHT = 2.0  # the density weights' bound, either way
 LOCAL_REACH = 2  # pixels: the stencil of _local_depth
-STRICT_COLUMN = 13  # pending stats: count of the points within the strict limits
 CLAIMED = np.int64(-2)  # a key on the axis of an existing voxel: never a voxel of its own
-BIAS = 1 << 20  # voxel coordinates are offset by 2^20 and packed in 21 bits each
-MASK = (1 << 21) - 1
-
-
-@nb.njit(cache=True, inline="always")
-def pack(ix: int, iy: int, iz: int) -> np.int64:
-    """Pack three voxel coordinates into one key."""
-    return np.int64(((ix + BIAS) & MASK) | (((iy + BIAS) & MASK) << 21) | (((iz + BIAS) & MASK) << 42))
-
-
 BLOCK_BITS = 2  # slots keep blocks of 4 x 4 x 4 voxels together
+BLOCK_COORD_BITS = COORD_BITS - BLOCK_BITS  # bits of a block's coordinate
+BLOCK_MASK = np.int64((1 << BLOCK_COORD_BITS) - 1)
 
 
 @nb.njit(cache=True, inline="always")
@@ -46,9 +87,9 @@ def slot_of(key: np.int64, mask: int) -> np.int64:
     """
     b = np.int64(BLOCK_BITS)
     low = np.int64((1 << BLOCK_BITS) - 1)
-    local = (key & low) | (((key >> 21) & low) << b) | (((key >> 42) & low) << (2 * b))
-    block = (key >> b) & np.int64(0x7FFFF) | (((key >> (21 + b)) & np.int64(0x7FFFF)) << 19)
-    block |= ((key >> (42 + b)) & np.int64(0x7FFFF)) << 38
+    local = ((key >> X_SHIFT) & low) | (((key >> Y_SHIFT) & low) << b) | (((key >> Z_SHIFT) & low) << (2 * b))
+    block = (key >> (X_SHIFT + b)) & BLOCK_MASK | (((key >> (Y_SHIFT + b)) & BLOCK_MASK) << BLOCK_COORD_BITS)
+    block |= ((key >> (Z_SHIFT + b)) & BLOCK_MASK) << (2 * BLOCK_COORD_BITS)
     h = np.uint64(block) * np.uint64(0x9E3779B97F4A7C15)
     # Back to int64 at once: numba promotes uint64 mixed with int64 to float64.
     return np.int64(((h >> np.uint64(29)) + np.uint64(local)) & np.uint64(mask))
@@ -192,21 +233,21 @@ def _voxel_in_view(
     its ray, sideways to the cylinder, so a cylinder cut by the image border or by a depth edge
     receives the points pushed in from one side only (a bias of a sizeable part of sigma).
     """
-    c0, c1, c2 = gate[j, 0], gate[j, 1], gate[j, 2]
+    c0, c1, c2 = gate[j, GATE_X], gate[j, GATE_Y], gate[j, GATE_Z]
     d0, d1, d2 = c0 - pose[0, 3], c1 - pose[1, 3], c2 - pose[2, 3]
     zj = d0 * pose[0, 2] + d1 * pose[1, 2] + d2 * pose[2, 2]
     if not (
-        limits[0] <= zj <= limits[1]
-        and limits[2] <= c0 <= limits[5]
-        and limits[3] <= c1 <= limits[6]
-        and limits[4] <= c2 <= limits[7]
+        limits[RANGE_MIN] <= zj <= limits[RANGE_MAX]
+        and limits[BOX_X_MIN] <= c0 <= limits[BOX_X_MAX]
+        and limits[BOX_Y_MIN] <= c1 <= limits[BOX_Y_MAX]
+        and limits[BOX_Z_MIN] <= c2 <= limits[BOX_Z_MAX]
     ):
         return False
     if gate[j, NOISY_COLUMN] == 0.0:
         return True
     xj = d0 * pose[0, 0] + d1 * pose[1, 0] + d2 * pose[2, 0]
     yj = d0 * pose[0, 1] + d1 * pose[1, 1] + d2 * pose[2, 1]
-    n0, n1, n2 = gate[j, 3], gate[j, 4], gate[j, 5]
+    n0, n1, n2 = gate[j, GATE_NX], gate[j, GATE_NY], gate[j, GATE_NZ]
     nx = n0 * pose[0, 0] + n1 * pose[1, 0] + n2 * pose[2, 0]
     ny = n0 * pose[0, 1] + n1 * pose[1, 1] + n2 * pose[2, 1]
     nz = n0 * pose[0, 2] + n1 * pose[1, 2] + n2 * pose[2, 2]
@@ -217,7 +258,12 @@ def _voxel_in_view(
         x = (xj + sign * half_height * nx) / z
         y = (yj + sign * half_height * ny) / z
         pad = radius / z
-        if x < limits[8] + pad or x > limits[9] - pad or y < limits[10] + pad or y > limits[11] - pad:
+        if (
+            x < limits[IMAGE_X_MIN] + pad
+            or x > limits[IMAGE_X_MAX] - pad
+            or y < limits[IMAGE_Y_MIN] + pad
+            or y > limits[IMAGE_Y_MAX] - pad
+        ):
             return False
         if not _sees_plane(gate, j, pose, limits, 2.0 * half_height, x, y, depth, scale, rays):
             return False
@@ -242,8 +288,8 @@ def _sees_plane(
     No data, or a point far in front of or behind the plane (an occluding surface, or one seen past
     an edge), means the rays through that part of the cylinder do not reach the surface.
     """
-    u = min(max(int(limits[12] * x + limits[14] + 0.5), 0), depth.shape[1] - 1)
-    v = min(max(int(limits[13] * y + limits[15] + 0.5), 0), depth.shape[0] - 1)
+    u = min(max(int(limits[FX] * x + limits[CX] + 0.5), 0), depth.shape[1] - 1)
+    v = min(max(int(limits[FY] * y + limits[CY] + 0.5), 0), depth.shape[0] - 1)
     z = depth[v, u] * scale
     if not z > 0.0:
         return False
@@ -252,7 +298,7 @@ def _sees_plane(
     s = 0.0
     for i in range(3):
         xi = pose[i, 0] * px + pose[i, 1] * py + pose[i, 2] * z + pose[i, 3]
-        s += (xi - gate[j, i]) * gate[j, 3 + i]
+        s += (xi - gate[j, GATE_CENTROID + i]) * gate[j, GATE_NORMAL + i]
     return abs(s) <= tolerance
 
 
@@ -272,7 +318,11 @@ def _density_weight(
     """
     zc = z - (d0 * pose[0, 2] + d1 * pose[1, 2] + d2 * pose[2, 2])
     # The camera's height above the voxel's plane, at the centre and at the point.
-    qc = (pose[0, 3] - g[0]) * g[3] + (pose[1, 3] - g[1]) * g[4] + (pose[2, 3] - g[2]) * g[5]
+    qc = (
+        (pose[0, 3] - g[GATE_X]) * g[GATE_NX]
+        + (pose[1, 3] - g[GATE_Y]) * g[GATE_NY]
+        + (pose[2, 3] - g[GATE_Z]) * g[GATE_NZ]
+    )
     q = qc - s
     if abs(q) < 1e-12:  # the camera in the point's plane: the bound below is the answer anyway
         return MAX_WEIGHT
@@ -475,14 +525,14 @@ def _accumulate_band(
     m = half_height
     single = False
     last_key, lo, hi, known, row, c = EMPTY, np.int64(0), np.int64(0), True, EMPTY, np.int64(0)
-    inv_mid2 = 4.0 / (limits[0] + limits[1]) ** 2
+    inv_mid2 = 4.0 / (limits[RANGE_MIN] + limits[RANGE_MAX]) ** 2
     # No point beyond h / 2 of the range can be in the cylinder of a voxel in range; new voxels' sums
     # take twice that, so the noise of a surface at the limits is not cut at two sigma (sigma = 5 mm).
     cut = 2 * m if collect_pending else m
     for v in range(v_start, v1):
         for u in range(u_start if v == v_start else 0, width):
             z = depth[v, u] * scale
-            if z < limits[0] - cut or z > limits[1] + cut or z <= 0.0:
+            if z < limits[RANGE_MIN] - cut or z > limits[RANGE_MAX] + cut or z <= 0.0:
                 continue
             px = rays[v, u, 0] * z
             py = rays[v, u, 1] * z
@@ -490,24 +540,24 @@ def _accumulate_band(
             x1 = pose[1, 0] * px + pose[1, 1] * py + pose[1, 2] * z + pose[1, 3]
             x2 = pose[2, 0] * px + pose[2, 1] * py + pose[2, 2] * z + pose[2, 3]
             if (
-                x0 < limits[2] - m
-                or x1 < limits[3] - m
-                or x2 < limits[4] - m
-                or x0 > limits[5] + m
-                or x1 > limits[6] + m
-                or x2 > limits[7] + m
+                x0 < limits[BOX_X_MIN] - m
+                or x1 < limits[BOX_Y_MIN] - m
+                or x2 < limits[BOX_Z_MIN] - m
+                or x0 > limits[BOX_X_MAX] + m
+                or x1 > limits[BOX_Y_MAX] + m
+                or x2 > limits[BOX_Z_MAX] + m
             ):
                 continue
             # Branch-free: these tests fail at random near the limits, where branches mispredict.
             strict = (
-                (z >= limits[0])
-                & (z <= limits[1])
-                & (x0 >= limits[2])
-                & (x1 >= limits[3])
-                & (x2 >= limits[4])
-                & (x0 <= limits[5])
-                & (x1 <= limits[6])
-                & (x2 <= limits[7])
+                (z >= limits[RANGE_MIN])
+                & (z <= limits[RANGE_MAX])
+                & (x0 >= limits[BOX_X_MIN])
+                & (x1 >= limits[BOX_Y_MIN])
+                & (x2 >= limits[BOX_Z_MIN])
+                & (x0 <= limits[BOX_X_MAX])
+                & (x1 <= limits[BOX_Y_MAX])
+                & (x2 <= limits[BOX_Z_MAX])
             )
             ix = int(np.floor(x0 * inv))
             iy = int(np.floor(x1 * inv))
@@ -545,22 +595,22 @@ def _accumulate_band(
                 if view[j] != 1:
                     continue
                 g = gate[j]
-                d0 = x0 - g[0]
-                d1 = x1 - g[1]
-                d2 = x2 - g[2]
-                s = d0 * g[3] + d1 * g[4] + d2 * g[5]
+                d0 = x0 - g[GATE_X]
+                d1 = x1 - g[GATE_Y]
+                d2 = x2 - g[GATE_Z]
+                s = d0 * g[GATE_NX] + d1 * g[GATE_NY] + d2 * g[GATE_NZ]
                 # Branch-free: beside the axis a point is in or out of a neighbour's cylinder at random,
                 # where a branch mispredicts; adding zeros leaves the sums bit for bit the same.
                 inside = np.float64((abs(s) <= half_height) & (d0 * d0 + d1 * d1 + d2 * d2 - s * s <= r2))
                 w = inside * _density_weight(z, d0, d1, d2, s, g, pose)
                 a = acc[j]
-                a[0] += inside
-                a[1] += w
-                a[2] += w * d0
-                a[3] += w * d1
-                a[4] += w * d2
-                a[5] += w * s
-                a[6] += w * s * s
+                a[ACC_COUNT] += inside
+                a[ACC_WEIGHT] += w
+                a[ACC_DX] += w * d0
+                a[ACC_DY] += w * d1
+                a[ACC_DZ] += w * d2
+                a[ACC_ALONG] += w * s
+                a[ACC_ALONG2] += w * s * s
                 hit |= bool(inside > 0.0)
             if hit:
                 used += 1
@@ -568,9 +618,11 @@ def _accumulate_band(
                 continue
             # The range decides on where the surface is, not on this noisy sample (which would keep one
             # tail of the noise at the limits and bias the new voxel's start): its neighbours' depth.
-            if not limits[0] + m <= z <= limits[1] - m:  # near the limits: is the surface in range?
+            if (
+                not limits[RANGE_MIN] + m <= z <= limits[RANGE_MAX] - m
+            ):  # near the limits: is the surface in range?
                 zs = _local_depth(depth, v, u) * scale
-                if not limits[0] <= zs <= limits[1]:
+                if not limits[RANGE_MIN] <= zs <= limits[RANGE_MAX]:
                     continue
             if row == EMPTY:
                 # A flying pixel (a depth between a foreground edge and the background behind it) has
@@ -589,19 +641,19 @@ def _accumulate_band(
             # The cylinder's density weight, (z / z_mid)^2: within a frame it undoes the rays' 1 / z^2,
             # and a scale shared by all frames leaves a mean unbiased.
             w = z * z * inv_mid2
-            st[0] += w
-            st[1] += w * q0
-            st[2] += w * q1
-            st[3] += w * q2
-            st[4] += w * q0 * q0
-            st[5] += w * q0 * q1
-            st[6] += w * q0 * q2
-            st[7] += w * q1 * q1
-            st[8] += w * q1 * q2
-            st[9] += w * q2 * q2
-            st[10] += w * (cam[0] - x0)
-            st[11] += w * (cam[1] - x1)
-            st[12] += w * (cam[2] - x2)
+            st[PEND_WEIGHT] += w
+            st[PEND_X] += w * q0
+            st[PEND_Y] += w * q1
+            st[PEND_Z] += w * q2
+            st[PEND_XX] += w * q0 * q0
+            st[PEND_XY] += w * q0 * q1
+            st[PEND_XZ] += w * q0 * q2
+            st[PEND_YY] += w * q1 * q1
+            st[PEND_YZ] += w * q1 * q2
+            st[PEND_ZZ] += w * q2 * q2
+            st[PEND_VIEW_X] += w * (cam[0] - x0)
+            st[PEND_VIEW_Y] += w * (cam[1] - x1)
+            st[PEND_VIEW_Z] += w * (cam[2] - x2)
             st[STRICT_COLUMN] += strict
     return in_range, used, n_pend, v1, 0
 
@@ -624,9 +676,7 @@ def add_coarse(
     """
     for i in range(keys.shape[0]):
         key = keys[i]
-        ix = int(key & MASK) - BIAS
-        iy = int((key >> 21) & MASK) - BIAS
-        iz = int((key >> 42) & MASK) - BIAS
+        ix, iy, iz = unpack(key)
         cx, cy, cz = ix // factor, iy // factor, iz // factor
         row = insert(table_keys, table_vals, pack(cx, cy, cz), np.int64(used))
         if row == used:
@@ -673,9 +723,7 @@ def neighbourhood_stats(
     along_axis = normals.shape[0] > 0
     for p in nb.prange(keys.shape[0]):  # rows are independent: the same sums whatever the threads
         key = keys[p]
-        ix = int(key & MASK) - BIAS
-        iy = int((key >> 21) & MASK) - BIAS
-        iz = int((key >> 42) & MASK) - BIAS
+        ix, iy, iz = unpack(key)
         cx, cy, cz = ix // factor, iy // factor, iz // factor
         m0, m1, m2 = 0.5 * voxel, 0.5 * voxel, 0.5 * voxel
         if along_axis:
@@ -707,20 +755,20 @@ def neighbourhood_stats(
 @nb.njit(cache=True, inline="always")
 def _shift_add(out: np.ndarray, st: np.ndarray, o0: float, o1: float, o2: float) -> None:
     """Add neighbour sums ``st`` whose corner is offset by (o0, o1, o2) from ours."""
-    n = st[0]
-    s0, s1, s2 = st[1] + n * o0, st[2] + n * o1, st[3] + n * o2
-    out[0] += n
-    out[1] += s0
-    out[2] += s1
-    out[3] += s2
+    n = st[PEND_WEIGHT]
+    s0, s1, s2 = st[PEND_X] + n * o0, st[PEND_Y] + n * o1, st[PEND_Z] + n * o2
+    out[PEND_WEIGHT] += n
+    out[PEND_X] += s0
+    out[PEND_Y] += s1
+    out[PEND_Z] += s2
     # sum (q + o)(q + o)^T = sum qq^T + o sum q^T + sum q o^T + n o o^T
-    out[4] += st[4] + 2 * o0 * st[1] + n * o0 * o0
-    out[5] += st[5] + o0 * st[2] + o1 * st[1] + n * o0 * o1
-    out[6] += st[6] + o0 * st[3] + o2 * st[1] + n * o0 * o2
-    out[7] += st[7] + 2 * o1 * st[2] + n * o1 * o1
-    out[8] += st[8] + o1 * st[3] + o2 * st[2] + n * o1 * o2
-    out[9] += st[9] + 2 * o2 * st[3] + n * o2 * o2
-    for c in range(10, out.shape[0]):
+    out[PEND_XX] += st[PEND_XX] + 2 * o0 * st[PEND_X] + n * o0 * o0
+    out[PEND_XY] += st[PEND_XY] + o0 * st[PEND_Y] + o1 * st[PEND_X] + n * o0 * o1
+    out[PEND_XZ] += st[PEND_XZ] + o0 * st[PEND_Z] + o2 * st[PEND_X] + n * o0 * o2
+    out[PEND_YY] += st[PEND_YY] + 2 * o1 * st[PEND_Y] + n * o1 * o1
+    out[PEND_YZ] += st[PEND_YZ] + o1 * st[PEND_Z] + o2 * st[PEND_Y] + n * o1 * o2
+    out[PEND_ZZ] += st[PEND_ZZ] + 2 * o2 * st[PEND_Z] + n * o2 * o2
+    for c in range(PEND_VIEW, out.shape[0]):
         out[c] += st[c]
 
 
@@ -1022,7 +1070,7 @@ def accumulate_rays(
         The (pixel, voxel) pairs accepted.
     """
     height, width = depth.shape
-    fx, fy, cx, cy = limits[12], limits[13], limits[14], limits[15]
+    fx, fy, cx, cy = limits[FX], limits[FY], limits[CX], limits[CY]
     r2 = radius * radius
     cam0, cam1, cam2 = pose[0, 3], pose[1, 3], pose[2, 3]
     used = 0
@@ -1030,14 +1078,16 @@ def accumulate_rays(
         if not active[j] or (flagged_only and gate[j, RAY_COLUMN] == 0.0):
             continue
         g = gate[j]
-        c0, c1, c2 = g[0], g[1], g[2]
+        c0, c1, c2 = g[GATE_X], g[GATE_Y], g[GATE_Z]
         if not (
-            limits[2] <= c0 <= limits[5] and limits[3] <= c1 <= limits[6] and limits[4] <= c2 <= limits[7]
+            limits[BOX_X_MIN] <= c0 <= limits[BOX_X_MAX]
+            and limits[BOX_Y_MIN] <= c1 <= limits[BOX_Y_MAX]
+            and limits[BOX_Z_MIN] <= c2 <= limits[BOX_Z_MAX]
         ):
             continue
         d0, d1, d2 = c0 - cam0, c1 - cam1, c2 - cam2
         zc = d0 * pose[0, 2] + d1 * pose[1, 2] + d2 * pose[2, 2]
-        if not limits[0] <= zc <= limits[1]:
+        if not limits[RANGE_MIN] <= zc <= limits[RANGE_MAX]:
             continue
         uc = fx * (d0 * pose[0, 0] + d1 * pose[1, 0] + d2 * pose[2, 0]) / zc + cx
         vc = fy * (d0 * pose[0, 1] + d1 * pose[1, 1] + d2 * pose[2, 1]) / zc + cy
@@ -1046,7 +1096,7 @@ def accumulate_rays(
         v_lo, v_hi = max(int(vc) - reach, 0), min(int(vc) + reach, height - 1)
         if u_lo > u_hi or v_lo > v_hi:
             continue
-        n0, n1, n2 = g[3], g[4], g[5]
+        n0, n1, n2 = g[GATE_NX], g[GATE_NY], g[GATE_NZ]
         row = acc[j]
         height_c = d0 * n0 + d1 * n1 + d2 * n2  # the plane's offset from the camera along n
         for v in range(v_lo, v_hi + 1):
@@ -1069,13 +1119,13 @@ def accumulate_rays(
                 if abs(s) > half_height:
                     continue
                 q0, q1, q2 = z * w0 - d0, z * w1 - d1, z * w2 - d2
-                row[0] += 1.0
-                row[1] += 1.0
-                row[2] += q0
-                row[3] += q1
-                row[4] += q2
-                row[5] += s
-                row[6] += s * s
+                row[ACC_COUNT] += 1.0
+                row[ACC_WEIGHT] += 1.0
+                row[ACC_DX] += q0
+                row[ACC_DY] += q1
+                row[ACC_DZ] += q2
+                row[ACC_ALONG] += s
+                row[ACC_ALONG2] += s * s
                 used += 1
     return used
 
@@ -1104,19 +1154,21 @@ def seen_through(
     is seen from behind by half its views.
     """
     height, width = depth.shape
-    fx, fy, cx, cy = limits[12], limits[13], limits[14], limits[15]
+    fx, fy, cx, cy = limits[FX], limits[FY], limits[CX], limits[CY]
     cam0, cam1, cam2 = pose[0, 3], pose[1, 3], pose[2, 3]
     for j in range(active.shape[0]):
         if not active[j]:
             continue
-        c0, c1, c2 = gate[j, 0], gate[j, 1], gate[j, 2]
+        c0, c1, c2 = gate[j, GATE_X], gate[j, GATE_Y], gate[j, GATE_Z]
         if not (
-            limits[2] <= c0 <= limits[5] and limits[3] <= c1 <= limits[6] and limits[4] <= c2 <= limits[7]
+            limits[BOX_X_MIN] <= c0 <= limits[BOX_X_MAX]
+            and limits[BOX_Y_MIN] <= c1 <= limits[BOX_Y_MAX]
+            and limits[BOX_Z_MIN] <= c2 <= limits[BOX_Z_MAX]
         ):
             continue
         d0, d1, d2 = c0 - cam0, c1 - cam1, c2 - cam2
         zc = d0 * pose[0, 2] + d1 * pose[1, 2] + d2 * pose[2, 2]
-        if not limits[0] <= zc <= limits[1]:
+        if not limits[RANGE_MIN] <= zc <= limits[RANGE_MAX]:
             continue
         u = int(fx * (d0 * pose[0, 0] + d1 * pose[1, 0] + d2 * pose[2, 0]) / zc + cx + 0.5)
         v = int(fy * (d0 * pose[0, 1] + d1 * pose[1, 1] + d2 * pose[2, 1]) / zc + cy + 0.5)
@@ -1130,10 +1182,10 @@ def seen_through(
         w1 = pose[1, 0] * a + pose[1, 1] * b + pose[1, 2]
         w2 = pose[2, 0] * a + pose[2, 1] * b + pose[2, 2]
         beyond = z - zc > free_space
-        if not beyond and w0 * gate[j, 3] + w1 * gate[j, 4] + w2 * gate[j, 5] >= 0.0:
+        if not beyond and w0 * gate[j, GATE_NX] + w1 * gate[j, GATE_NY] + w2 * gate[j, GATE_NZ] >= 0.0:
             continue  # from behind the voxel's plane only seeing past it tells anything
         acc[j, RESIDUAL_COLUMN] += 1.0
         if beyond:
-            acc[j, RESIDUAL_COLUMN + 1] += 1.0
+            acc[j, SEEN_PAST_COLUMN] += 1.0
         elif z - zc < -free_space:
-            acc[j, RESIDUAL_COLUMN + 2] += 1.0
+            acc[j, SEEN_BEFORE_COLUMN] += 1.0

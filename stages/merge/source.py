@@ -80,8 +80,7 @@ def ingest_frames(ingest_dir: Path, batch: int = 1) -> Iterator[PosedFrame]:
 
     One by default: a 16-frame batch (29 MB at 1280x720) is one allocation that Arrow's allocator
     gives back to the system when it is freed, and the next is faulted in anew, page by page; a
-    frame's buffer is reused. Reading 300 frames at 1280x720 on the bench machine took 2.0-4.4 s
-    of system time 16 at a time, 0.05 s one at a time.
+    frame's buffer is reused, so reading one at a time spends far less system time.
     """
     _, scale = read_camera(ingest_dir)
     poses = read_poses(ingest_dir)

@@ -22,10 +22,10 @@ import pyarrow.parquet as pq
 
 from cellscan.recordings.drivers.choices import ReplayPace
 from cellscan.recordings.geometry.ply import write_ply
-from cellscan.stages.merge import kernels as k
 from cellscan.stages.merge.choices import Method
 from cellscan.stages.merge.cylinder import CylinderMerge, CylinderSettings, VoxelCloud
 from cellscan.stages.merge.errors import MergeError
+from cellscan.stages.merge.keys import pack_cells
 from cellscan.stages.merge.source import PosedFrame, ingest_frames, read_camera
 
 T = TypeVar("T")
@@ -165,11 +165,7 @@ def _baseline(method: Method, frames: Iterable[PosedFrame], camera: Any, s: Cyli
     normals = cloud.normals if cloud.normals is not None else np.full((count, 3), np.nan)
     n = cloud.counts.astype(np.int64) if cloud.counts is not None else np.zeros(count, np.int64)
     cells = np.floor(points / s.voxel_m).astype(np.int64)
-    keys = (
-        ((cells[:, 0] + k.BIAS) & k.MASK)
-        | (((cells[:, 1] + k.BIAS) & k.MASK) << 21)
-        | (((cells[:, 2] + k.BIAS) & k.MASK) << 42)
-    )
+    keys = pack_cells(cells)
     counts = {"frames": cloud.frames, "points": count}
     return VoxelCloud(keys, points, normals, n, nan, nan.copy(), nan.copy(), counts)
 
