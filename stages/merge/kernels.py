@@ -97,7 +97,7 @@ def slot_of(key: np.int64, mask: int) -> np.int64:
 
 # Span tables: what a pixel's key needs of the axis and voxel tables, in one row of one open-addressing
 # table, (key, start | count << SPAN_BITS | flags), so that a probe loads a single cache line where the
-# two tables, the list starts and the list took five misses. A list of one voxel (most of them) holds
+# two tables, the list starts and the list would take five misses. A list of one voxel (most of them) holds
 # the voxel itself in place of its start (SINGLE).
 SPAN_BITS = 32
 SPAN_LOW = np.int64((1 << SPAN_BITS) - 1)
@@ -134,7 +134,7 @@ def span_table(
     """The span table of an axis table and its lists, flagging the keys of ``voxel_keys`` KNOWN.
 
     ``reuse`` (a table no longer needed) is filled again where it has the size the table needs:
-    pages of fresh memory cost more than writing them (32 MB a round at 1280x720).
+    pages of fresh memory cost more than writing them.
     """
     filled = 0
     for table in (axis_keys, voxel_keys):
@@ -388,20 +388,19 @@ def accumulate_frames(
 
     The frames are taken a band of BAND_ROWS image rows at a time, every frame's band in turn: a
     scan's next frames see the same surface at nearly the same pixels, so the voxel, span and
-    pending rows one frame's band loads from memory are still in cache for the others' (beyond the
-    2 MiB of L2 a random load costs ~200 ns on the bench machine, and those loads are most of a
-    frame's time). With F = 1 the points are taken in the order of the image, as one frame alone.
+    pending rows one frame's band loads from memory are still in cache for the others' (those
+    loads, mostly cache misses, are most of a frame's time). With F = 1 the points are taken in
+    the order of the image, as one frame alone.
 
     Args:
         depths: (F, H, W) depth counts (uint16) or metres (float32) of F frames.
         scale: Metres per count.
         rays: (H, W, 3) per-pixel rays (x/z, y/z, 1).
         poses: (F, 4, 4) each frame's base_T_camera.
-        limits: [zmin, zmax, xmin, ymin, zmin_box, xmax, ymax, zmax_box] (range, then bounding box),
-            then the image's extent [xmin, xmax, ymin, ymax] in x/z, y/z and the pinhole [fx, fy, cx,
-            cy]. A voxel takes a point only if the voxel itself is within the limits, seen from this
-            camera; points are first cut at the range widened by h / 2, the gate's reach along the
-            normal (by h for new voxels' sums).
+        limits: ``layout.make_limits``' array: range, bounding box, image extent, pinhole. A voxel
+            takes a point only if the voxel itself is within the limits, seen from this camera;
+            points are first cut at the range widened by h / 2, the gate's reach along the normal
+            (by h for new voxels' sums).
         voxel: Voxel edge, m.
         radius: Cylinder radius r.
         half_height: Half the cylinder height, h / 2.
@@ -410,18 +409,17 @@ def accumulate_frames(
             the voxel table).
         list_voxel: The voxels of each list: those whose cylinder passes through the key's voxel (the
             lists are contiguous, so a point's candidates load together).
-        gate: (V, 8) each voxel's cylinder: centroid (3), normal (3), noisy flag, ray flag (one
-            cache line a row). The centroids are fixed during a round: they are the gate centres.
+        gate: (V, GATE_COLUMNS) each voxel's cylinder (``layout``): centroid, normal, noisy and ray
+            flags. The centroids are fixed during a round: they are the gate centres.
         active: (V,) voxel is kept (not suppressed), one entry per voxel so far.
         first_voxel: Only voxels with an id at least this are updated.
-        acc: (V, 7) accumulators: count, then weighted: sum(w), sum(w (x - c)) (3), sum(w s),
-            sum(w s^2), s = (x - c) . n, relative to the gate centre c (the caller moves them to the
-            voxel's anchor); w is ``_density_weight``'s, (z / z_c)^2 (a_c / a)^2 within a factor 2.
+        acc: (V, ACC_COLUMNS) accumulators (``layout``, ACC_COUNT to ACC_ALONG2), relative to the
+            gate centre c (the caller moves them to the voxel's anchor); w is ``_density_weight``'s,
+            (z / z_c)^2 (a_c / a)^2 within a factor 2.
         pend_keys: Hash keys of the pending table (keys of voxels not yet initialised).
         pend_vals: Hash values of the pending table (row in pend_stats).
-        pend_stats: (P, 14) pending sums, weighted by (z / z_mid)^2: weight, sum x (3), sum xx^T upper
-            (6), sum view (3), relative to the voxel's corner; and the count of points within the
-            strict limits.
+        pend_stats: (P, STAT_COLUMNS) pending sums (``layout``), weighted by (z / z_mid)^2, relative
+            to the voxel's corner; and the count of points within the strict limits.
         pend_used: Rows of ``pend_stats`` in use.
         collect_pending: Accumulate points of unknown voxels into the pending table.
         skip_ray_voxels: Leave the voxels flagged in RAY_COLUMN out (``accumulate_rays`` updates
@@ -527,7 +525,7 @@ def _accumulate_band(
     last_key, lo, hi, known, row, c = EMPTY, np.int64(0), np.int64(0), True, EMPTY, np.int64(0)
     inv_mid2 = 4.0 / (limits[RANGE_MIN] + limits[RANGE_MAX]) ** 2
     # No point beyond h / 2 of the range can be in the cylinder of a voxel in range; new voxels' sums
-    # take twice that, so the noise of a surface at the limits is not cut at two sigma (sigma = 5 mm).
+    # take twice that, so the noise of a surface at the limits is not cut at two sigma.
     cut = 2 * m if collect_pending else m
     for v in range(v_start, v1):
         for u in range(u_start if v == v_start else 0, width):
@@ -626,8 +624,8 @@ def _accumulate_band(
                     continue
             if row == EMPTY:
                 # A flying pixel (a depth between a foreground edge and the background behind it) has
-                # no neighbour at its depth: it starts no pending voxel (tested only here, where a
-                # key's run finds no row, as testing every pending pixel cost 17 % at 1280x720).
+                # no neighbour at its depth: it starts no pending voxel. Tested only here, where a key's
+                # run finds no row: the test is too costly for every pending pixel.
                 if not _has_depth_neighbour(depth, v, u, half_height / scale):
                     continue
                 row = insert(pend_keys, pend_vals, key, np.int64(n_pend))

@@ -49,10 +49,10 @@ def digest(cloud):
 
 # Warm-up, outside the timing: numba loads its cached kernels on the first call.
 merge_frames(iter([next(ingest_frames(ingest))] * 2), camera, MergeSettings("cylinder"))
-t0 = time.perf_counter()
+t0, c0 = time.perf_counter(), time.process_time()
 cloud = merge_frames(ingest_frames(ingest), camera, MergeSettings("cylinder"))
-seconds = time.perf_counter() - t0
-out = {"frames": cloud.counts["frames"], "seconds": seconds, "points": len(cloud.points),
+seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+out = {"frames": cloud.counts["frames"], "seconds": seconds, "cpu_seconds": cpu, "points": len(cloud.points),
        "cloud_sha256": digest(cloud), "counts": cloud.counts}
 if artefacts != "-":
     from cellscan.stages.merge import merge
@@ -138,8 +138,12 @@ def main() -> None:
                         print(side, row["resolution"], runs[side][-1]["fps"], file=sys.stderr)
                 for side in sides:
                     fps = [r["fps"] for r in runs[side]]
-                    row[side] = {"fps_runs": fps, "fps_median": statistics.median(fps)}
+                    cpu = [round(r["cpu_seconds"], 2) for r in runs[side]]
+                    row[side] = {"fps_runs": fps, "fps_median": statistics.median(fps), "cpu_s_runs": cpu}
                 row["new_over_old"] = round(row["new"]["fps_median"] / row["old"]["fps_median"], 3)
+                # CPU seconds (all threads) are steadier than wall time on a shared machine.
+                cpu_old, cpu_new = (statistics.median(row[side]["cpu_s_runs"]) for side in ("old", "new"))
+                row["cpu_old_over_new"] = round(cpu_old / cpu_new, 3)
                 hashes = {r["cloud_sha256"] for side in sides for r in [first[side], *runs[side]]}
                 same_files = first["old"]["artefacts_sha256"] == first["new"]["artefacts_sha256"]
                 same_counts = first["old"]["counts"] == first["new"]["counts"]
