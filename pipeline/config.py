@@ -62,10 +62,29 @@ class CellConfig:
     part: dict[str, Any] = field(default_factory=dict)
 
 
-def _number(value: Any, where: str) -> float:
+MAX_TRANSLATION_M = 1000.0
+"""Larger translations are no robot cell's: a unit slip (millimetres) or a typo."""
+MAX_CLOCK_OFFSET_S = 4e9
+"""Stamps are int64 nanoseconds; larger offsets overflow them."""
+
+
+def _number(value: Any, where: str, low: float | None = None, high: float | None = None) -> float:
+    """A finite number within ``(low, high]`` (``low`` excluded) where they are given."""
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ConfigError(f"{where}: {value!r} is not a number")
-    return float(value)
+    number = float(value)
+    if not np.isfinite(number):
+        raise ConfigError(f"{where}: {value!r} is not a finite number")
+    if (low is not None and number <= low) or (high is not None and number > high):
+        bounds = (
+            f"above {low:g}"
+            if high is None
+            else f"within ±{high:g}"
+            if low == -high
+            else f"in ({low}, {high}]"
+        )
+        raise ConfigError(f"{where}: {value!r}; expected a number {bounds}")
+    return number
 
 
 def _vector(value: Any, n: int, where: str) -> list[float]:
@@ -84,8 +103,12 @@ def transform_from_table(table: Any, where: str) -> tuple[float, ...]:
             raise ConfigError(f"{where}.matrix: expected 4 rows of 4 numbers")
         matrix = np.array([_vector(r, 4, f"{where}.matrix") for r in rows])
         _check_rigid(matrix, where)
+        if np.abs(matrix[:3, 3]).max() > MAX_TRANSLATION_M:
+            raise ConfigError(f"{where}.matrix: translation beyond {MAX_TRANSLATION_M:g} m; expected metres")
         return tuple(matrix.reshape(-1).tolist())
     xyz = _vector(table.get("xyz"), 3, f"{where}.xyz")
+    if max(abs(v) for v in xyz) > MAX_TRANSLATION_M:
+        raise ConfigError(f"{where}.xyz: {xyz} m is beyond {MAX_TRANSLATION_M:g} m; expected metres")
     if "quat_xyzw" in table:
         quat = _vector(table["quat_xyzw"], 4, f"{where}.quat_xyzw")
         if not np.isclose(np.linalg.norm(quat), 1.0, atol=1e-6):
@@ -139,7 +162,9 @@ def load_config(path: Path | None) -> CellConfig:
     if path is None:
         return CellConfig()
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a text file (byte {exc.start} is not UTF-8); expected TOML") from exc
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read the cell configuration ({exc.strerror})") from exc
     except tomllib.TOMLDecodeError as exc:
@@ -150,8 +175,13 @@ def load_config(path: Path | None) -> CellConfig:
     scale = camera.get("depth_scale")
     ingest = IngestSettings(
         topics=TopicOverrides(**{k: _text(topics, k, f"{path}: topics") for k in topics}),
-        depth_scale=None if scale is None else _number(scale, f"{path}: camera.depth_scale"),
-        time_offset_s=_number(camera.get("time_offset_s", 0.0), f"{path}: camera.time_offset_s"),
+        depth_scale=None if scale is None else _number(scale, f"{path}: camera.depth_scale", low=0.0),
+        time_offset_s=_number(
+            camera.get("time_offset_s", 0.0),
+            f"{path}: camera.time_offset_s",
+            -MAX_CLOCK_OFFSET_S,
+            MAX_CLOCK_OFFSET_S,
+        ),
         urdf=(path.parent / urdf) if urdf else None,
         base_frame=_text(robot, "base_frame", f"{path}: robot", "base_link") or "base_link",
         flange_frame=_text(robot, "flange_frame", f"{path}: robot", "tool0") or "tool0",

@@ -6,6 +6,7 @@ Not a test module: tests import these helpers and compare what ingest reads agai
 from __future__ import annotations
 
 import heapq
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -155,8 +156,12 @@ def write_scan(
     with_robot_description: bool = False,
     robot_description_text: str | None = None,
     compression: Compression = "none",
+    edit_joints: Callable[[np.ndarray], None] | None = None,
 ) -> ScanTruth:
     """Write a short scan: depth frames + camera_info, joint states, /tf_static, /robot_description.
+
+    ``edit_joints`` may change the (samples, joints) positions in place before they are written (to
+    write bad samples); the returned truth holds the positions as written.
 
     Messages are written in log-time order. Joint states start 0.1 s before the first frame and run at
     ``joint_rate`` until at least 0.1 s after the last one. The static topics come first, stamped at the
@@ -171,6 +176,8 @@ def write_scan(
     joint_stamps = _periodic(FIRST_STAMP_NS - JOINT_MARGIN_NS, frame_stamps[-1] + JOINT_MARGIN_NS, joint_rate)
     names = tuple(joint_names)
     positions = np.array([joint_positions(len(names), (t - FIRST_STAMP_NS) / 1e9) for t in joint_stamps])
+    if edit_joints is not None:
+        edit_joints(positions)
     K = np.array([[width * 0.7, 0.0, (width - 1) / 2], [0.0, width * 0.7, (height - 1) / 2], [0.0, 0.0, 1.0]])
     chain = camera_chain()
     description = (robot_description_text or minimal_urdf(names)) if with_robot_description else None

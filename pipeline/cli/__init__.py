@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import sys
 
 import click
 
@@ -50,6 +51,19 @@ cli.add_command(report_command)
 cli.add_command(run_command)
 
 
+INTERRUPTED = 128 + 2
+"""Exit status after Ctrl-C (SIGINT), as shells report a process that SIGINT ended."""
+
+
 def main() -> None:
-    """Console-script entry point."""
-    cli()
+    """Console-script entry point: click's errors as usual, Ctrl-C as exit status 130."""
+    try:
+        cli.main(standalone_mode=False)
+    except click.exceptions.Abort:
+        click.echo("interrupted", err=True)
+        sys.exit(INTERRUPTED)
+    except click.ClickException as exc:
+        exc.show()
+        sys.exit(exc.exit_code)
+    except click.exceptions.Exit as exc:
+        sys.exit(exc.exit_code)

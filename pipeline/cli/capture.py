@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any, Literal, get_args
 import click
 
 from cellscan.pipeline.cli.options import library_errors, progress_bar, result_line, warn
-from cellscan.pipeline.cli.types import RESOLUTION, TRANSFORM, FloatVector
+from cellscan.pipeline.cli.types import CLOCK_OFFSET_S, COUNT, RESOLUTION, TRANSFORM, FloatVector, Number
 from cellscan.recordings.formats.choices import FORMATS, Format
 from cellscan.recordings.sim.choices import KINDS, PACES, PRESETS, SCENES
 
@@ -188,7 +188,13 @@ def _hardware(
     show_default=True,
     help="Depth resolution (848x480 or 1280x720).",
 )
-@click.option("--fps", type=float, default=30.0, show_default=True, help="Camera frame rate.")
+@click.option(
+    "--fps",
+    type=Number(0.0, 1000.0, low_open=True, unit="Hz"),
+    default=30.0,
+    show_default=True,
+    help="Camera frame rate.",
+)
 @click.option(
     "--noise",
     type=click.Choice(PRESETS),
@@ -200,7 +206,7 @@ def _hardware(
 @click.option("--link-errors", type=FloatVector(6, "m"), help="Simulated link-length errors, 6 numbers (m).")
 @click.option(
     "--time-offset",
-    type=float,
+    type=CLOCK_OFFSET_S,
     default=0.0,
     show_default=True,
     help="Simulated robot-minus-camera clock offset (s).",
@@ -217,7 +223,7 @@ def _hardware(
     show_default=True,
     help="Sim/replay pacing.",
 )
-@click.option("--max-frames", type=int, help="Stop the simulated scan after this many frames.")
+@click.option("--max-frames", type=COUNT, help="Stop the simulated scan after this many frames.")
 @click.option(
     "--replay",
     type=click.Path(exists=True, path_type=Path),
@@ -227,7 +233,7 @@ def _hardware(
     "--robot-url", default="http://192.168.125.1", show_default=True, help="ABB controller RWS address."
 )
 @click.option(
-    "--queue", type=int, default=64, show_default=True, help="Frame queue size before frames are dropped."
+    "--queue", type=COUNT, default=64, show_default=True, help="Frame queue size before frames are dropped."
 )
 @click.option("--seed", type=int, default=0, show_default=True, help="Simulation seed.")
 @library_errors

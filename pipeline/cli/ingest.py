@@ -17,7 +17,7 @@ from cellscan.pipeline.cli.options import (
     recording_argument,
     workspace_option,
 )
-from cellscan.pipeline.cli.types import TRANSFORM
+from cellscan.pipeline.cli.types import CLOCK_OFFSET_S, POSITIVE_M, TRANSFORM
 
 if TYPE_CHECKING:
     from cellscan.pipeline.config import CellConfig
@@ -64,8 +64,8 @@ def print_ingest(run: StageRun, ws: Path) -> None:
 @click.option("--depth-topic", help="Depth image topic (default: found by type and name).")
 @click.option("--camera-info-topic", help="CameraInfo topic of the depth stream.")
 @click.option("--joint-topic", help="JointState topic (default: /joint_states).")
-@click.option("--depth-scale", type=float, help="Metres per depth unit (default: from the recording).")
-@click.option("--time-offset", type=float, help="Seconds added to camera stamps to get robot time.")
+@click.option("--depth-scale", type=POSITIVE_M, help="Metres per depth unit (default: from the recording).")
+@click.option("--time-offset", type=CLOCK_OFFSET_S, help="Seconds added to camera stamps to get robot time.")
 @click.option("--urdf", type=click.Path(exists=True, dir_okay=False, path_type=Path), help="Robot URDF.")
 @click.option("--base-frame", help="Robot base frame (default base_link).")
 @click.option("--flange-frame", help="Robot flange frame (default tool0).")

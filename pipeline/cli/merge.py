@@ -15,7 +15,15 @@ from cellscan.pipeline.cli.options import (
     progress_bar,
     workspace_option,
 )
-from cellscan.pipeline.cli.types import BOX, TRANSFORM
+from cellscan.pipeline.cli.types import (
+    BOX,
+    CLOCK_OFFSET_S,
+    COUNT,
+    NON_NEGATIVE_M,
+    POSITIVE_M,
+    TRANSFORM,
+    Number,
+)
 from cellscan.recordings.drivers.choices import REPLAY_PACES, ReplayPace
 from cellscan.stages.merge.choices import GATES, METHODS, NEIGHBOURS
 
@@ -50,29 +58,34 @@ def print_merge(run: StageRun, ws: Path) -> None:
     show_default=True,
     help="cylinder: the paper's merge; append (B1/B2), append_range (B3), tsdf: baselines.",
 )
-@click.option("--voxel", "voxel_m", type=float, help="Voxel edge in m [0.002].")
-@click.option("--min-range", "min_range_m", type=float, help="Nearest acceptable depth in m [0.30].")
-@click.option("--max-range", "max_range_m", type=float, help="Farthest acceptable depth in m [0.45].")
-@click.option("--radius", "radius_m", type=float, help="Cylinder radius r in m [0.001].")
+@click.option("--voxel", "voxel_m", type=POSITIVE_M, help="Voxel edge in m [0.002].")
+@click.option("--min-range", "min_range_m", type=POSITIVE_M, help="Nearest acceptable depth in m [0.30].")
+@click.option("--max-range", "max_range_m", type=POSITIVE_M, help="Farthest acceptable depth in m [0.45].")
+@click.option("--radius", "radius_m", type=POSITIVE_M, help="Cylinder radius r in m [0.001].")
 @click.option(
     "--ray-radius",
     "ray_radius_m",
-    type=float,
+    type=POSITIVE_M,
     help="The ray rule's r: how far from the centroid a pixel's ray may meet the voxel's plane in m [0.002].",
 )
 @click.option(
     "--free-space",
     "free_space_m",
-    type=float,
+    type=POSITIVE_M,
     help="Leave out a voxel that most of its views see through, or see a surface before, by more "
     "than this in m [0.003].",
 )
-@click.option("--height", "height_m", type=float, help="Cylinder height h in m [0.020].")
-@click.option("--buffer", "buffer_s", type=float, help="Round (live buffer) length in s [5].")
+@click.option("--height", "height_m", type=POSITIVE_M, help="Cylinder height h in m [0.020].")
+@click.option(
+    "--buffer",
+    "buffer_s",
+    type=Number(0.0, low_open=True, unit="s"),
+    help="Round (live buffer) length in s [5].",
+)
 @click.option(
     "--normal-radius",
     "normal_radius_m",
-    type=float,
+    type=POSITIVE_M,
     help="Radius of the points giving a new voxel its normal in m, >= 3 sigma [0.006].",
 )
 @click.option(
@@ -82,24 +95,27 @@ def print_merge(run: StageRun, ws: Path) -> None:
     "(where the surface seen ends): more coverage at high noise, less accurate points there [off].",
 )
 @click.option(
-    "--min-points", type=int, help="Points in range a voxel needs in a round to be initialised [3]."
+    "--min-points", type=COUNT, help="Points in range a voxel needs in a round to be initialised [3]."
 )
 @click.option(
     "--sigma",
     "camera_sigma_m",
-    type=float,
+    type=POSITIVE_M,
     help="Camera sigma for the uncertainty model in m [observed spread].",
 )
 @click.option(
-    "--omega", "omega_m", type=float, help="Calibration + robot error added to the uncertainty in m [0.0007]."
+    "--omega",
+    "omega_m",
+    type=NON_NEGATIVE_M,
+    help="Calibration + robot error added to the uncertainty in m [0.0007].",
 )
-@click.option("--min-observations", type=int, help="Leave out voxels with fewer accepted points [1].")
+@click.option("--min-observations", type=COUNT, help="Leave out voxels with fewer accepted points [1].")
 @click.option(
     "--bbox",
     type=BOX,
     help="Bounding box xmin,ymin,zmin,xmax,ymax,zmax in m (base frame); points outside are dropped.",
 )
-@click.option("--threads", type=int, help="Frames merged in parallel [2].")
+@click.option("--threads", type=COUNT, help="Frames merged in parallel [2].")
 @click.option(
     "--neighbours",
     type=click.Choice(NEIGHBOURS),
@@ -132,7 +148,7 @@ def print_merge(run: StageRun, ws: Path) -> None:
 )
 @click.option(
     "--time-offset",
-    type=float,
+    type=CLOCK_OFFSET_S,
     default=0.0,
     show_default=True,
     help="With --follow: seconds added to camera stamps.",

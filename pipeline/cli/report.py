@@ -16,7 +16,7 @@ from cellscan.pipeline.cli.options import (
     result_line,
     workspace_option,
 )
-from cellscan.pipeline.cli.types import TRANSFORM
+from cellscan.pipeline.cli.types import TRANSFORM, Number
 
 if TYPE_CHECKING:
     from cellscan.pipeline.runner import StageRun
@@ -77,10 +77,16 @@ report_options = [
         type=TRANSFORM,
         help="base_T_part: 'x,y,z,roll,pitch,yaw' or 'x,y,z,qx,qy,qz,qw' (m, rad).",
     ),
-    click.option("--tolerance", type=float, default=0.5, show_default=True, help="Tolerance band, ± mm."),
+    click.option(
+        "--tolerance",
+        type=Number(0.0, low_open=True, unit="mm"),
+        default=0.5,
+        show_default=True,
+        help="Tolerance band, ± mm.",
+    ),
     click.option(
         "--max-distance",
-        type=float,
+        type=Number(0.0, low_open=True, unit="mm"),
         default=5.0,
         show_default=True,
         help="Points farther from the reference (mm) are no data.",
@@ -128,6 +134,10 @@ def report_command(
       cellscan report -o ws --reference part_a.stl --part-pose 1.1,0,0,0,0,0 --tolerance 0.5
       cellscan report -o cmp --compare ws-cylinder --compare ws-tsdf --compare ws-b3
     """
+    if compare_with and reference is not None:
+        raise click.UsageError(
+            "--reference and --compare exclude each other: --compare sets reports side by side"
+        )
     if compare_with:
         from cellscan.reports.compare import compare
 

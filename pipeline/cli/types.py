@@ -145,3 +145,51 @@ class ResolutionType(_Type):
 TRANSFORM = TransformType()
 BOX = BoxType()
 RESOLUTION = ResolutionType()
+
+
+class Number(click.ParamType[float]):
+    """A finite float within bounds; ``nan``, ``inf`` and out-of-range values are usage errors.
+
+    click's ``FloatRange`` lets ``nan`` through (every comparison with it is false), and a stage would
+    then fail far from the option, or not at all.
+    """
+
+    name = "number"
+
+    def __init__(
+        self, low: float | None = None, high: float | None = None, *, low_open: bool = False, unit: str = ""
+    ) -> None:
+        self.low, self.high, self.low_open, self.unit = low, high, low_open, unit
+
+    def describe(self) -> str:
+        """The accepted range, for messages and help."""
+        unit = f" {self.unit}" if self.unit else ""
+        if self.low is not None and self.high is not None:
+            return (
+                f"a number from {self.low:g}{' (excluded)' if self.low_open else ''} to {self.high:g}{unit}"
+            )
+        if self.low is not None:
+            return f"a number {'above' if self.low_open else 'at least'} {self.low:g}{unit}"
+        if self.high is not None:
+            return f"a number at most {self.high:g}{unit}"
+        return f"a finite number{unit}"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> float:
+        """Parse and check the value."""
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            self.fail(f"{value!r} is not a number; expected {self.describe()}", param, ctx)
+        too_low = self.low is not None and (number <= self.low if self.low_open else number < self.low)
+        too_high = self.high is not None and number > self.high
+        if not math.isfinite(number) or too_low or too_high:
+            self.fail(f"{value!r}: expected {self.describe()}", param, ctx)
+        return number
+
+
+POSITIVE_M = Number(0.0, low_open=True, unit="m")
+POSITIVE = Number(0.0, low_open=True)
+NON_NEGATIVE_M = Number(0.0, unit="m")
+CLOCK_OFFSET_S = Number(-4e9, 4e9, unit="s")
+"""A clock offset: stamps are int64 nanoseconds, so an offset beyond about 9e9 s overflows them."""
+COUNT = click.IntRange(min=1)

@@ -57,7 +57,8 @@ class CameraIntrinsics:
         """Read a rosbags ``CameraInfo`` message.
 
         Raises:
-            RecordingContentError: Zero size or focal length, or an unsupported distortion model.
+            RecordingContentError: Zero size or focal length, a non-finite K or D, or an unsupported
+                distortion model.
         """
         k = np.asarray(_field(msg, "K"), dtype=float)
         d = tuple(float(x) for x in np.asarray(_field(msg, "D"), dtype=float))
@@ -72,6 +73,11 @@ class CameraIntrinsics:
             distortion=d,
             frame_id=str(msg.header.frame_id),
         )
+        if not (np.all(np.isfinite(k)) and all(np.isfinite(d))):
+            raise RecordingContentError(
+                f"{where}: camera_info K {k.tolist()} or D {list(d)} holds a non-finite number; "
+                "expected a calibrated camera"
+            )
         if intr.width <= 0 or intr.height <= 0 or intr.fx <= 0 or intr.fy <= 0:
             raise RecordingContentError(
                 f"{where}: camera_info has size {intr.width}x{intr.height} and focal length "

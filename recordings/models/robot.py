@@ -17,6 +17,7 @@ import numpy.typing as npt
 import pinocchio
 
 from cellscan.recordings.models.errors import RobotModelError
+from cellscan.recordings.models.native import native_stderr
 
 BUILTIN_URDF: Path = Path(__file__).parents[1] / "data" / "abb_irb2600_12_165.urdf"
 """URDF of the ABB IRB 2600-12/1.65 (kinematics of ROS-Industrial abb_irb2600_support, no meshes)."""
@@ -112,11 +113,20 @@ class RobotModel:
         Raises:
             RobotModelError: The URDF is invalid, a frame is missing, or a joint is unsupported.
         """
-        try:
-            model = pinocchio.buildModelFromXML(text)
-        except Exception as exc:  # pinocchio raises ValueError/RuntimeError; never let them escape raw.
-            detail = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise RobotModelError(f"{source}: not a valid URDF robot model ({detail})") from exc
+        with native_stderr() as parser_said:
+            try:
+                model = pinocchio.buildModelFromXML(text)
+            except Exception as exc:  # pinocchio raises ValueError/RuntimeError; never let them escape raw.
+                failed: Exception | None = exc
+            else:
+                failed = None
+        if failed is not None:
+            # urdfdom names the cause on stderr ("Error:   Joint [j] ... does not specify limits").
+            said = [
+                line.removeprefix("Error:").strip() for line in parser_said() if line.startswith("Error:")
+            ]
+            detail = said[0] if said else str(failed).strip().splitlines()[0] or type(failed).__name__
+            raise RobotModelError(f"{source}: not a valid URDF robot model ({detail})") from failed
         return cls(model, urdf_text=text, flange_frame=flange_frame, base_frame=base_frame, source=source)
 
     @classmethod

@@ -273,16 +273,32 @@ def _hand_eye(
     return None, "none"
 
 
+JOINT_SKIPS = {
+    "non_finite": "skipped {n} joint sample(s) with non-finite positions",
+    "reordered": "{n} joint sample(s) were logged out of stamp order; sorted by stamp",
+    "duplicate_stamp": "skipped {n} joint sample(s) repeating an earlier stamp",
+}
+"""The warning for each kind of joint-sample skip counted in ``joint_samples_skipped``."""
+
+
 def _joint_table(
     rec: Recording, topics: TopicChoice, meta: _Metadata, robot: RobotModel, summary: IngestSummary
 ) -> tuple[np.ndarray, np.ndarray]:
     if topics.joint_states is None or not meta.joints.stamps:
+        dropped = meta.joints.skipped.get("non_finite", 0)
+        what = (
+            f"all {dropped} joint samples on {topics.joint_states} have non-finite positions"
+            if dropped
+            else "no joint states (sensor_msgs/JointState)"
+        )
         summary.warnings.append(
-            f"{rec.path}: no joint states (sensor_msgs/JointState); poses.parquet has no rows, so later "
-            "stages cannot place these frames"
+            f"{rec.path}: {what}; poses.parquet has no rows, so later stages cannot place these frames"
         )
         return np.zeros(0, dtype=np.int64), np.zeros((0, len(robot.joint_names)))
-    return meta.joints.table(robot, f"{rec.path}: {topics.joint_states}")
+    table = meta.joints.table(robot, f"{rec.path}: {topics.joint_states}")
+    for reason, n in meta.joints.skipped.items():
+        summary.warnings.append(f"{topics.joint_states}: {JOINT_SKIPS[reason].format(n=n)}")
+    return table
 
 
 def _write_table(path: Path, table: pa.Table, metadata: dict[str, str] | None = None) -> None:

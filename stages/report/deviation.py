@@ -49,17 +49,30 @@ def load_reference(path: Path, base_T_part: np.ndarray) -> Reference:
     """
     if not path.is_file():
         raise ReportError(f"{path}: no such reference file")
-    mesh = o3d.io.read_triangle_mesh(path)
-    if len(mesh.triangles):
+    # Open3D warns on stderr when a file holds no triangles; that case is handled below.
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        mesh = o3d.io.read_triangle_mesh(path)
+        cloud = None if len(mesh.triangles) else o3d.io.read_point_cloud(path)
+    if cloud is None:
+        _check_finite(np.asarray(mesh.vertices), path, "vertex")
         mesh.transform(base_T_part)
         mesh.compute_triangle_normals()
         return Reference(path, mesh, np.asarray(mesh.vertices), None)
-    cloud = o3d.io.read_point_cloud(path)
     if not len(cloud.points):
         raise ReportError(f"{path}: holds no triangles and no points; expected a mesh (STL) or a cloud (PLY)")
+    _check_finite(np.asarray(cloud.points), path, "point")
     cloud.transform(base_T_part)
     normals = np.asarray(cloud.normals) if cloud.has_normals() else None
     return Reference(path, None, np.asarray(cloud.points), normals)
+
+
+def _check_finite(points: np.ndarray, path: Path, what: str) -> None:
+    bad = ~np.isfinite(points).all(axis=1)
+    if bad.any():
+        raise ReportError(
+            f"{path}: {int(bad.sum())} {what}(s) of {len(points)} have non-finite coordinates "
+            f"(the first is {what} {int(np.flatnonzero(bad)[0])}); expected a clean reference"
+        )
 
 
 def deviations(points: np.ndarray, reference: Reference) -> tuple[np.ndarray, bool]:

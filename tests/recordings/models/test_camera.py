@@ -92,3 +92,10 @@ def test_zero_focal_length_is_rejected() -> None:
     msg = camera_info(ROS2, d=[], w=0)
     with pytest.raises(RecordingContentError, match=r"^f: /info: camera_info has size 0x48"):
         CameraIntrinsics.from_camera_info(msg, "f: /info")
+
+
+def test_non_finite_k_is_rejected() -> None:
+    msg = camera_info(ROS2, d=[])
+    msg.k[4] = np.nan  # type: ignore[attr-defined]
+    with pytest.raises(RecordingContentError, match=r"^f: /info: camera_info K .* holds a non-finite number"):
+        CameraIntrinsics.from_camera_info(msg, "f: /info")
