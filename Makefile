@@ -16,6 +16,7 @@ $(BIN)/.installed: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[dev]'
+	$(BIN)/python -m cellscan.pipeline.warm
 	touch $@
 
 setup: $(BIN)/.installed

@@ -79,10 +79,13 @@ def write_json(path: Path, data: Any) -> None:
 @contextmanager
 def stage_folder(ws: Path, stage: str) -> Iterator[Path]:
     """Yield a fresh temporary folder; on success it replaces ``WS/<stage>``, on failure it is removed."""
-    ws.mkdir(parents=True, exist_ok=True)
     tmp = ws / f".{stage}.tmp-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
+    try:
+        ws.mkdir(parents=True, exist_ok=True)
+        tmp.mkdir()
+    except OSError as exc:
+        raise WorkspaceError(f"{ws}: cannot write the workspace ({exc.strerror or exc})") from exc
     try:
         yield tmp
     except BaseException:  # KeyboardInterrupt too: never leave the half-written folder behind
@@ -168,13 +171,19 @@ def workspace_lock(ws: Path) -> Iterator[None]:
     Raises:
         WorkspaceError: Another process holds the workspace.
     """
-    ws.mkdir(parents=True, exist_ok=True)
+    try:
+        ws.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise WorkspaceError(f"{ws}: cannot create the workspace ({exc.strerror or exc})") from exc
     key = os.path.realpath(ws)
     if key in _HELD:
         fd, depth = _HELD[key]
         _HELD[key] = (fd, depth + 1)
     else:
-        fd = os.open(key, os.O_RDONLY | os.O_DIRECTORY)
+        try:
+            fd = os.open(key, os.O_RDONLY | os.O_DIRECTORY)
+        except OSError as exc:
+            raise WorkspaceError(f"{ws}: cannot use as a workspace ({exc.strerror or exc})") from exc
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as exc:

@@ -54,6 +54,9 @@ def library_errors(func: F) -> F:
             return func(*args, **kwargs)
         except LIBRARY_ERRORS as exc:
             raise click.ClickException(str(exc)) from exc
+        except OSError as exc:  # the disk, not the input: full, read-only, gone
+            where = exc.filename if exc.filename is not None else "cellscan"
+            raise click.ClickException(f"{where}: {exc.strerror or exc}") from exc
 
     return wrapper  # type: ignore[return-value]
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -228,3 +229,27 @@ def test_ctrl_c_exits_130_with_one_line(tmp_path: Path) -> None:
     assert child.returncode == INTERRUPTED, err
     assert err.strip().splitlines()[-1] == "interrupted"
     assert "Traceback" not in err
+
+
+@pytest.mark.parametrize("where", ["under_a_file", "read_only", "proc"])
+def test_a_workspace_that_cannot_be_written_is_one_line(tmp_path: Path, where: str) -> None:
+    if where == "under_a_file":
+        (tmp_path / "file").write_text("x")
+        ws = tmp_path / "file" / "ws"
+    elif where == "read_only":
+        if os.geteuid() == 0:
+            pytest.skip("root writes into read-only folders")
+        (tmp_path / "ro").mkdir(mode=0o555)
+        ws = tmp_path / "ro" / "ws"
+    else:
+        ws = Path("/proc/cellscan-ws")
+    result = CliRunner().invoke(cli, ["ingest", SCAN, "-o", str(ws)])
+    assert result.exit_code == 1, result.output
+    assert result.output.startswith(f"Error: {ws}: cannot create the workspace (")
+    assert len(result.output.splitlines()) == 1
+
+
+def test_the_warm_up_compiles_both_depth_types_and_distances() -> None:
+    from cellscan.pipeline.warm import compile_distances, compile_kernels
+
+    assert compile_kernels() > 0 and compile_distances() > 0
