@@ -50,3 +50,11 @@ def end_to_end(tmp_path_factory: pytest.TempPathFactory) -> EndToEnd:
     result = CliRunner().invoke(cli, args)
     assert result.exit_code == 0, result.output
     return EndToEnd(ws, args, result.output)
+
+
+@pytest.fixture
+def end_to_end_copy(end_to_end: EndToEnd, tmp_path: Path) -> Path:
+    """A copy of the shared end-to-end workspace, for tests that damage it."""
+    import shutil
+
+    return Path(shutil.copytree(end_to_end.ws, tmp_path / "ws"))

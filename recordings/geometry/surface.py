@@ -11,6 +11,8 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
+from cellscan.recordings.geometry.errors import GeometryError
+
 o3c = o3d.core
 MeshLike = o3d.geometry.TriangleMesh | o3d.t.geometry.TriangleMesh
 _CPU = o3c.Device("CPU:0")
@@ -49,6 +51,13 @@ class Surface:
         """Exact float64 (distance, closest point, triangle) for each point; see ``exact.py``."""
         from cellscan.recordings.geometry.exact import neighbourhoods, refine
 
+        finite = np.isfinite(points).all(axis=1)
+        if not finite.all():
+            # Embree returns no triangle for a NaN query, and the exact refinement would index with it.
+            raise GeometryError(
+                f"{int((~finite).sum())} of {len(points)} points have non-finite coordinates "
+                f"(the first is point {int(np.flatnonzero(~finite)[0])}); expected finite points in metres"
+            )
         if self._rings is None:
             self._rings = neighbourhoods(self.triangles, len(self.vertices))
         seeds = (

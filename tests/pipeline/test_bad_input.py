@@ -253,3 +253,39 @@ def test_the_warm_up_compiles_both_depth_types_and_distances() -> None:
     from cellscan.pipeline.warm import compile_distances, compile_kernels
 
     assert compile_kernels() > 0 and compile_distances() > 0
+
+
+def test_non_finite_points_never_reach_the_distance_kernels() -> None:
+    import open3d as o3d
+
+    from cellscan.recordings.geometry.errors import GeometryError
+    from cellscan.recordings.geometry.surface import signed_distances
+
+    box = o3d.geometry.TriangleMesh.create_box(0.1, 0.1, 0.1)
+    points = np.array([[0.05, 0.05, 0.2], [np.nan, 0.0, 0.0]])
+    with pytest.raises(
+        GeometryError, match=r"^1 of 2 points have non-finite coordinates \(the first is point 1\)"
+    ):
+        signed_distances(points, box)
+
+
+def test_a_cloud_corrupted_in_place_is_refused_by_the_report(end_to_end_copy: Path) -> None:
+    cloud = end_to_end_copy / "merge" / "cloud.ply"
+    data = bytearray(cloud.read_bytes())
+    data[-100:] = b"\xff" * 100  # NaN-ish garbage in the last points, same size
+    cloud.write_bytes(bytes(data))
+    result = CliRunner().invoke(
+        cli,
+        [
+            "report",
+            "-o",
+            str(end_to_end_copy),
+            "--reference",
+            str(scene_path("part_a")),
+            "--force",
+            "--part-pose",
+            "1.1,0,0,0,0,0",
+        ],
+    )
+    assert result.exit_code == 1
+    assert result.output.startswith(f"Error: {cloud}: differs from what `cellscan merge` wrote")
