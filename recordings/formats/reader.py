@@ -7,7 +7,10 @@ message object, whatever the format, so the code downstream sees one message mod
 
 Every full pass over a topic is checked against the count the recording's index lists for it: a
 reader that silently returns fewer messages (truncation, or rosbags' QoS matching on some ROS 2 bags)
-is an error, never an empty result.
+is an error, never an empty result. A recording that cannot be opened normally because its writer did
+not finish it (no index, summary or ``metadata.yaml``) or because it was cut short is read by the
+scanners of :mod:`cellscan.recordings.formats.recovery`, which count what they index and say in
+``Recording.recovery`` what they could not read.
 """
 
 from __future__ import annotations
@@ -17,13 +20,16 @@ from abc import ABC, abstractmethod
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import TYPE_CHECKING, Any, BinaryIO
 
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
 from cellscan.recordings.formats.errors import RecordingFormatError
+
+if TYPE_CHECKING:
+    from cellscan.recordings.formats.recovery import Recovery
 
 ROSBAG1_MAGIC = b"#ROSBAG V2.0\n"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -78,6 +84,7 @@ class Recording(ABC):
         start_ns: First log time, nanoseconds.
         end_ns: Last log time, nanoseconds.
         notes: Things the reader noticed and worked around, for reports.
+        recovery: What a recovery scan read and lost, when the recording could not be read normally.
     """
 
     path: Path
@@ -86,6 +93,7 @@ class Recording(ABC):
     start_ns: int = 0
     end_ns: int = 0
     notes: list[str] = field(default_factory=list)
+    recovery: Recovery | None = None
 
     def __enter__(self) -> Recording:
         return self
@@ -363,8 +371,38 @@ def _ros2_storage(path: Path) -> str:
     return "unknown"
 
 
+def _open_ros2_bag(path: Path) -> Recording:
+    from cellscan.recordings.formats import recovery
+
+    files = sorted(p for p in path.iterdir() if p.suffix in (".mcap", ".db3"))
+    if not (path / "metadata.yaml").exists():
+        if len(files) != 1:
+            raise RecordingFormatError(
+                f"{path}: folder has no metadata.yaml; expected a ROS 2 bag folder "
+                f"(or one .mcap or .db3 storage file to recover, found {len(files)})"
+            )
+        reason = "the bag has no metadata.yaml (its writer did not finish it)"
+        return recovery.recover_ros2_storage(path, files[0], reason)
+    try:
+        bag = RosbagsRecording(path, f"ROS 2 bag ({_ros2_storage(path)})")
+    except RecordingFormatError as exc:
+        if len(files) != 1:
+            raise
+        reason = f"rosbags cannot open the bag ({one_line(exc.__cause__ or exc)})"
+        return recovery.recover_ros2_storage(path, files[0], reason)
+    bad = bag.unreadable_topics()
+    if not bad:
+        return bag
+    bag.close()
+    return _storage_fallback(bag, bad)
+
+
 def open_recording(path: Path) -> Recording:
     """Open a recording of any supported format.
+
+    Intact recordings are read through their index. One whose index, summary or ``metadata.yaml`` is
+    missing or cut off is scanned instead (:mod:`cellscan.recordings.formats.recovery`); the returned
+    recording's ``recovery`` then says what was read and what was lost.
 
     Args:
         path: A ``.bag`` file, a ``.mcap`` file, or a ROS 2 bag folder (or a file inside one).
@@ -373,29 +411,56 @@ def open_recording(path: Path) -> Recording:
         The open recording; close it (or use ``with``).
 
     Raises:
-        RecordingFormatError: The path is missing or not a recording this reader understands.
+        RecordingFormatError: The path is missing, not a recording this reader understands, or holds
+            no readable message.
     """
+    from cellscan.recordings.formats import recovery
+
     path = Path(path)
     if not path.exists():
         raise RecordingFormatError(f"{path}: no such file or folder")
-    if path.is_file() and path.suffix in (".db3", ".mcap") and (path.parent / "metadata.yaml").exists():
+    if path.is_file() and path.suffix in (".db3", ".mcap") and _in_bag_folder(path):
         path = path.parent
     if path.is_dir():
-        if not (path / "metadata.yaml").exists():
-            raise RecordingFormatError(f"{path}: folder has no metadata.yaml; expected a ROS 2 bag folder")
-        bag = RosbagsRecording(path, f"ROS 2 bag ({_ros2_storage(path)})")
-        bad = bag.unreadable_topics()
-        if not bad:
-            return bag
-        bag.close()
-        return _storage_fallback(bag, bad)
+        return _open_ros2_bag(path)
     with path.open("rb") as f:
         head = f.read(len(ROSBAG1_MAGIC))
     if head.startswith(MCAP_MAGIC):
-        return McapRecording(path)
+        try:
+            return McapRecording(path)
+        except RecordingFormatError as exc:
+            return recovery.McapRecovery(path, _why_mcap(path, exc))
     if head == ROSBAG1_MAGIC:
-        return RosbagsRecording(path, "ROS 1 bag")
+        try:
+            return RosbagsRecording(path, "ROS 1 bag")
+        except RecordingFormatError as exc:
+            return recovery.Bag1Recovery(path, _why(exc, "the bag"))
     raise RecordingFormatError(
         f"{path}: not a recording (starts with {head[:8]!r}); "
         "expected a ROS 1 bag, an MCAP file or a ROS 2 bag folder"
     )
+
+
+def _in_bag_folder(path: Path) -> bool:
+    """Whether a storage file is read as its ROS 2 bag folder (a lone ``.mcap`` is a plain MCAP file)."""
+    return path.suffix == ".db3" or (path.parent / "metadata.yaml").exists()
+
+
+def _why_mcap(path: Path, exc: RecordingFormatError) -> str:
+    with path.open("rb") as f:
+        f.seek(max(0, path.stat().st_size - len(MCAP_MAGIC)))
+        tail = f.read()
+    if tail != MCAP_MAGIC:
+        return "the MCAP file has no footer (its writer did not finish it, or it was cut short)"
+    return _why(exc, "the MCAP file")
+
+
+def _why(exc: RecordingFormatError, what: str) -> str:
+    """Why a file needs recovery, from the error its normal reader raised."""
+    cause = exc.__cause__
+    text = one_line(cause) if cause is not None else str(exc).split(": ", 1)[-1]
+    if "not indexed" in text:
+        return f"{what} has no index (its writer did not close it)"
+    if "no summary" in text:
+        return f"{what} has no summary section (its writer did not finish it)"
+    return f"{what} cannot be read through its index ({text})"

@@ -7,8 +7,12 @@ One :class:`RecordingWriter` writes every recording format that ingest reads:
 * ``mcap-ros1`` / ``mcap-ros2``: a plain ``.mcap`` file with ``ros1msg``/``ros1`` or ``ros2msg``/``cdr``
   schemas and encodings, as written by ``mcap convert`` or Foxglove tools.
 
-Messages go to disk as they are written (the underlying writers keep at most one chunk, about 1 MiB, in
-memory), so the capture command can record a long scan frame by frame.
+Messages go to disk in batches as they are written, so the capture command can record a long scan frame
+by frame and a killed capture loses at most the batch in progress: a batch ends when it holds about
+1 MiB (the chunk size of the bag and MCAP writers) or spans :data:`BATCH_SPAN_NS` of log time. Each
+finished chunk is handed to the operating system at once (ROS 1 bags, MCAP), and sqlite3 storage
+commits each batch in WAL mode; what a killed writer leaves is read back by
+:mod:`cellscan.recordings.formats.recovery`.
 """
 
 from __future__ import annotations
@@ -30,6 +34,8 @@ from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Bag2Writer
 from rosbags.rosbag2 import WriterError as Bag2WriterError
 from rosbags.rosbag2.metadata import dump_qos_v8
+from rosbags.rosbag2.storage_mcap import McapWriter as Bag2McapWriter
+from rosbags.rosbag2.storage_sqlite3 import Sqlite3Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.msg import denormalize_msgtype
 from scipy.spatial.transform import Rotation
@@ -46,6 +52,8 @@ if TYPE_CHECKING:
     from rosbags.typesys.store import Typestore
 
 __all__ = [
+    "BATCH_BYTES",
+    "BATCH_SPAN_NS",
     "COMPRESSED_DEPTH_MAX_M",
     "COMPRESSED_DEPTH_QUANTIZATION",
     "Compression",
@@ -64,6 +72,11 @@ _COMPRESSIONS: dict[str, tuple[str, ...]] = {
     "ros2-mcap": ("none",),
     "ros2-sqlite3": ("none",),
 }
+
+BATCH_BYTES = 1 << 20
+"""Serialized bytes after which a batch ends (the bag and MCAP writers' own chunk size)."""
+BATCH_SPAN_NS = 1_000_000_000
+"""Log time a batch may span before it goes to disk: bounds what a kill loses when messages are small."""
 
 # Topics that ROS publishes latched (ROS 1) or with transient-local durability (ROS 2).
 _LATCHED_TOPICS = frozenset({"/tf_static", "/robot_description"})
@@ -116,6 +129,24 @@ class _Sink(Protocol):
     def close(self) -> None: ...
 
 
+@dataclass
+class _Batch:
+    """Messages written since the last batch went to disk."""
+
+    size: int = 0
+    first_ns: int | None = None
+
+    def add(self, stamp_ns: int, size: int) -> bool:
+        """Count a message; True when the batch is due to go to disk."""
+        self.size += size
+        if self.first_ns is None:
+            self.first_ns = stamp_ns
+        return self.size >= BATCH_BYTES or stamp_ns - self.first_ns >= BATCH_SPAN_NS
+
+    def reset(self) -> None:
+        self.size, self.first_ns = 0, None
+
+
 class _Bag1Sink:
     """ROS 1 bag through :class:`rosbags.rosbag1.Writer`."""
 
@@ -125,6 +156,7 @@ class _Bag1Sink:
             self._writer.set_compression(Bag1Writer.CompressionFormat[compression.upper()])
         self._typestore = typestore
         self._connections: dict[str, Connection] = {}
+        self._batch = _Batch()
         self._writer.open()
 
     def add_topic(self, topic: str, msgtype: str, *, latched: bool) -> None:
@@ -133,7 +165,19 @@ class _Bag1Sink:
         )
 
     def write(self, topic: str, stamp_ns: int, data: memoryview) -> None:
+        bio = self._writer.bio
+        assert bio is not None
+        chunks = len(self._writer.chunks)
         self._writer.write(self._connections[topic], stamp_ns, data)
+        if len(self._writer.chunks) != chunks:  # rosbags wrote a full chunk
+            self._batch.reset()
+        elif self._batch.add(stamp_ns, len(data)):
+            self._writer.write_chunk(self._writer.chunks[-1])
+            self._batch.reset()
+        else:
+            return
+        # Hand the chunk and its index records to the OS now, not when Python's buffer fills.
+        bio.flush()
 
     def close(self) -> None:
         # Writer.close (not its __exit__, which drops the index after an error) keeps the bag indexed.
@@ -148,7 +192,15 @@ class _Bag2Sink:
         self._writer = Bag2Writer(path, version=8, storage_plugin=storage)
         self._typestore = typestore
         self._connections: dict[str, Connection] = {}
+        self._batch = _Batch()
         self._writer.open()
+        self._storage = self._writer.storage
+        if isinstance(self._storage, Sqlite3Writer):
+            # WAL: a commit appends to the -wal file, so committing each batch stays cheap, and a
+            # killed writer leaves every committed batch readable. NORMAL syncs at checkpoints only,
+            # which survives a killed process (not a power cut) without an fsync per batch.
+            self._storage.conn.execute("PRAGMA journal_mode=WAL")
+            self._storage.conn.execute("PRAGMA synchronous=NORMAL")
 
     def add_topic(self, topic: str, msgtype: str, *, latched: bool) -> None:
         self._connections[topic] = self._writer.add_connection(
@@ -156,9 +208,30 @@ class _Bag2Sink:
         )
 
     def write(self, topic: str, stamp_ns: int, data: memoryview) -> None:
+        storage = self._storage
+        if isinstance(storage, Sqlite3Writer):
+            self._writer.write(self._connections[topic], stamp_ns, data)
+            if self._batch.add(stamp_ns, len(data)):
+                storage.conn.commit()
+                self._batch.reset()
+            return
+        assert isinstance(storage, Bag2McapWriter)
+        chunks = len(storage.chunks)
         self._writer.write(self._connections[topic], stamp_ns, data)
+        if len(storage.chunks) != chunks:  # rosbags wrote a full chunk
+            self._batch.reset()
+        elif self._batch.add(stamp_ns, len(data)):
+            storage.close_chunk()
+            self._batch.reset()
+        else:
+            return
+        storage.bio.flush()
 
     def close(self) -> None:
+        if isinstance(self._storage, Sqlite3Writer):
+            # A finished bag is a plain rollback-journal database again, as other tools expect.
+            self._storage.conn.commit()
+            self._storage.conn.execute("PRAGMA journal_mode=DELETE")
         self._writer.close()
 
 
@@ -178,6 +251,7 @@ class _McapSink:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._sequence: dict[str, int] = {}
+        self._batch = _Batch()
 
     def _schema_id(self, msgtype: str) -> int:
         if msgtype not in self._schemas:
@@ -203,8 +277,15 @@ class _McapSink:
 
     def write(self, topic: str, stamp_ns: int, data: memoryview) -> None:
         sequence = self._sequence[topic]
+        written = self._stream.tell()
         self._writer.add_message(self._channels[topic], stamp_ns, bytes(data), stamp_ns, sequence)
         self._sequence[topic] = sequence + 1
+        if self._stream.tell() != written:  # the mcap writer finished a full chunk
+            self._stream.flush()
+            self._batch.reset()
+        elif self._batch.add(stamp_ns, len(data)):
+            self._writer.flush()  # type: ignore[no-untyped-call]  # mcap leaves it unannotated
+            self._batch.reset()
 
     def close(self) -> None:
         try:

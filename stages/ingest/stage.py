@@ -107,7 +107,8 @@ def ingest(
     """
     summary = IngestSummary()
     with open_recording(recording) as rec:
-        summary.notes.extend(rec.notes)
+        # The recovery line goes to the warnings instead: the user must know the recording was cut.
+        summary.notes.extend(n for n in rec.notes if rec.recovery is None or n != rec.recovery.describe())
         topics = choose_topics(rec, settings.topics)
         meta = _read_metadata(rec, topics)
         camera = _require_camera(rec, topics, meta)
@@ -151,6 +152,11 @@ def ingest(
             "robot_model": _model_label(settings, meta, robot),
             "hand_eye_source": hand_eye_source,
         }
+        if rec.recovery is not None:
+            summary.counts["recovered"] = rec.recovery.to_json()
+            summary.warnings.append(
+                f"{rec.path}: {rec.recovery.describe()}; ingested {len(frames.stamps)} frames from it"
+            )
     for reason, n in frames.skipped.items():
         summary.warnings.append(f"skipped {n} depth frame(s): {reason.replace('_', ' ')}")
     return summary
