@@ -26,7 +26,7 @@ from cellscan.recordings.formats.reader import Recording, open_recording
 if TYPE_CHECKING:
     from factory import ScanTruth
 
-    from cellscan.recordings.formats.writer import Format
+    from cellscan.recordings.formats.writer import Compression, Format
 
 
 def long_scan(path: Path, fmt: Format) -> ScanTruth:
@@ -142,6 +142,27 @@ def test_cut_recordings_give_back_every_whole_chunk(
                 in (rec.recovery.describe())
             )
         assert rec.notes[-1] == rec.recovery.describe()
+
+
+@pytest.mark.parametrize(
+    ("fmt", "compression", "name"),
+    [
+        ("ros1", "lz4", "scan.bag"),
+        ("ros1", "bz2", "scan.bag"),
+        ("mcap-ros1", "lz4", "scan.mcap"),
+        ("mcap-ros2", "zstd", "scan.mcap"),
+    ],
+)
+def test_compressed_chunks_are_recovered(
+    tmp_path: Path, fmt: Format, compression: Compression, name: str
+) -> None:
+    truth = write_scan(
+        tmp_path / name, fmt, n_frames=16, fps=4.0, width=40, height=30, compression=compression
+    )
+    layout = chunks(truth.path)
+    cut = cut_copy(truth.path, tmp_path / f"cut_{name}", (layout[3][0] + layout[3][1]) // 2)
+    with open_recording(cut) as rec:
+        assert_prefix(rec, truth, sum(c[2] for c in layout[:3]))
 
 
 @pytest.mark.parametrize(
