@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
@@ -280,9 +281,13 @@ KILL_FORMATS = [
 
 
 def recording_size(path: Path) -> int:
-    if path.is_dir():
-        return sum(p.stat().st_size for p in path.iterdir())
-    return path.stat().st_size if path.exists() else 0
+    """Bytes written so far; sqlite3's journal files come and go while the writer runs."""
+    files = list(path.iterdir()) if path.is_dir() else [path]
+    size = 0
+    for file in files:
+        with contextlib.suppress(FileNotFoundError):
+            size += file.stat().st_size
+    return size
 
 
 def write_and_kill(path: Path, fmt: str) -> int:
