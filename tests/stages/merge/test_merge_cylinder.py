@@ -22,8 +22,9 @@ from cellscan.recordings.models.kinematics import look_at
 from cellscan.recordings.sim.depth_camera import DepthNoiseModel, SimulatedDepthCamera
 from cellscan.recordings.sim.scan import d415_intrinsics
 from cellscan.recordings.sim.synthetic import pose
-from cellscan.stages.merge import CylinderMerge, CylinderSettings, MergeSettings, kernels, merge
+from cellscan.stages.merge import CylinderMerge, CylinderSettings, MergeSettings, kernels, layout, merge
 from cellscan.stages.merge.errors import MergeError
+from cellscan.stages.merge.keys import pack
 from cellscan.stages.merge.source import PosedFrame
 from cellscan.stages.merge.stage import read_ahead
 
@@ -145,7 +146,7 @@ def test_every_point_in_a_cylinder_is_tried_against_its_voxel(tilt_deg: float) -
             + (rho * np.sin(phi))[:, None] * w
         )
         ijk = np.floor(points / voxel).astype(np.int64)
-        for key in {int(kernels.pack(*v)) for v in ijk.tolist()}:
+        for key in {int(pack(*v)) for v in ijk.tolist()}:
             assert (key, i) in listed
 
 
@@ -187,7 +188,7 @@ def test_a_pending_table_takes_as_many_keys_as_it_has_rows(width: int, height: i
     pend = merge.pending[0]
     rows = len(pend.stats)
     assert len(pend.keys) & (len(pend.keys) - 1) == 0 and len(pend.keys) >= 2 * rows
-    keys = kernels.pack(0, 0, 0) + np.arange(rows, dtype=np.int64) * 7  # distinct keys
+    keys = pack(0, 0, 0) + np.arange(rows, dtype=np.int64) * 7  # distinct keys
     kernels.insert_all(pend.keys, pend.vals, keys, 0)
     assert np.count_nonzero(pend.keys != kernels.EMPTY) == rows
     pend.used = rows
@@ -481,7 +482,7 @@ def test_a_view_of_a_voxel_counts_for_the_free_space_test(
     depth = np.full((CAMERA.height, CAMERA.width), depth_m, np.float32)
     args = (merger.limits, 0.01, 0.003, gate, np.ones(1, bool), acc)
     kernels.seen_through(depth, 1.0, merger.rays, np.ascontiguousarray(DOWN, np.float64), *args)
-    column = kernels.RESIDUAL_COLUMN
+    column = layout.RESIDUAL_COLUMN
     assert acc[0, column : column + 3].tolist() == [views, beyond, before]
 
 
