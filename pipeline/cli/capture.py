@@ -98,16 +98,45 @@ def _real_drivers(camera: Source, robot: Source, opts: dict[str, Any]) -> tuple[
         clock = ReplayClock("fast" if opts["pace"] == "fast" else "recorded")
         return ReplayCamera(opts["replay"], clock), ReplayRobot(opts["replay"], clock)
     if camera == "realsense" and robot == "abb":
-        from cellscan.recordings.drivers.abb import AbbConfig, AbbRobot
+        from cellscan.recordings.drivers.abb import AbbRobot
         from cellscan.recordings.drivers.realsense import RealSenseCamera, RealSenseConfig
 
         width, height = _resolution(opts["resolution"])
+        arm_config = _abb_config(opts)
         cam = RealSenseCamera(RealSenseConfig(width=width, height=height, fps=int(opts["fps"])))
-        return cam, AbbRobot(AbbConfig(rws_url=opts["robot_url"]))
+        return cam, AbbRobot(arm_config)
     raise ConfigError(
         f"--camera {camera} with --robot {robot}: "
         "expected sim with sim, replay with replay, or realsense with abb"
     )
+
+
+def _abb_config(opts: dict[str, Any]) -> Any:
+    from cellscan.recordings.drivers.abb import AbbConfig
+
+    if opts["robot_url"] is None:
+        raise ConfigError("--robot abb needs --robot-url http://<address of the controller's WAN port>")
+    return AbbConfig(rws_url=opts["robot_url"])
+
+
+def _dry_run(camera: Source, robot: Source, opts: dict[str, Any]) -> None:
+    from cellscan.recordings.drivers.check import check_cell
+
+    cam, arm = _real_drivers(camera, robot, opts)
+    for line in check_cell(cam, arm).lines:
+        echo(line)
+
+
+def _write_rapid(path: Path, trajectory: JointTrajectory | None, opts: dict[str, Any]) -> None:
+    from cellscan.recordings.drivers.abb_rapid import rapid_module
+
+    if trajectory is None:
+        raise ConfigError("--write-rapid needs --trajectory (its first waypoint is the start pose)")
+    text = rapid_module(trajectory, _abb_config(opts))
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text, encoding="utf-8")
+    tmp.replace(path)
+    echo(f"RAPID module -> {path}")
 
 
 def _hardware(
@@ -148,9 +177,8 @@ def _hardware(
     "-o",
     "--output",
     "out",
-    required=True,
     type=click.Path(path_type=Path),
-    help="Recording to write (must not exist).",
+    help="Recording to write (must not exist); not needed with --dry-run or --write-rapid.",
 )
 @click.option(
     "--camera",
@@ -225,8 +253,16 @@ def _hardware(
     type=click.Path(exists=True, path_type=Path),
     help="Recording played by --camera/--robot replay.",
 )
+@click.option("--robot-url", help="ABB controller's RWS address on its WAN port (needed with --robot abb).")
 @click.option(
-    "--robot-url", default="http://192.168.125.1", show_default=True, help="ABB controller RWS address."
+    "--dry-run",
+    is_flag=True,
+    help="Check the connected cell (devices, options, clocks, controller state) and exit; nothing moves.",
+)
+@click.option(
+    "--write-rapid",
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="Write the RAPID EGM module for --trajectory and --robot-url's settings, and exit.",
 )
 @click.option(
     "--queue", type=int, default=64, show_default=True, help="Frame queue size before frames are dropped."
@@ -234,7 +270,7 @@ def _hardware(
 @click.option("--seed", type=int, default=0, show_default=True, help="Simulation seed.")
 @library_errors
 def capture_command(
-    out: Path, camera: Source, robot: Source, trajectory: Path | None, fmt: Format, **opts: Any
+    out: Path | None, camera: Source, robot: Source, trajectory: Path | None, fmt: Format, **opts: Any
 ) -> None:
     """Record a scan: the robot executes a trajectory while the camera streams.
 
@@ -247,8 +283,17 @@ def capture_command(
       cellscan capture -o scan_a --scene part_a
       cellscan capture -o calib.mcap --format mcap-ros2 --scene table --kind calibration
       cellscan capture -o copy.bag --format ros1 --camera replay --robot replay --replay scan_a
+      cellscan capture --camera realsense --robot abb --robot-url http://10.0.0.20 --dry-run
     """
     traj = JointTrajectory.read(trajectory) if trajectory else None
+    if opts["write_rapid"] is not None:
+        _write_rapid(opts["write_rapid"], traj, opts)
+        return
+    if opts["dry_run"]:
+        _dry_run(camera, robot, opts)
+        return
+    if out is None:
+        raise ConfigError("-o/--output is required (the recording to write)")
     if camera == "sim" and robot == "sim":
         _sim(out, fmt, traj, opts)
     else:

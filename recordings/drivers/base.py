@@ -3,7 +3,11 @@
 A camera yields stamped depth frames; a robot executes a joint trajectory and yields stamped joint
 states while it moves. Both are context managers (``start`` on enter, ``stop`` on exit). Stamps are
 nanoseconds on the device's clock; the offset between the two clocks is the robot-camera time offset
-that ingest corrects.
+that ingest corrects; :attr:`Driver.clock_info` says which clock that is, so that a capture can refuse
+a camera and a robot whose stamps cannot be related.
+
+``stop`` may be called from another thread while ``frames`` or ``joint_states`` is being iterated: the
+iterator then ends. That is how a capture ends a camera that streams until it is stopped.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from types import TracebackType
 
 import numpy as np
 
+from cellscan.recordings.drivers.clocks import ClockInfo
 from cellscan.recordings.models.camera import CameraIntrinsics
 from cellscan.recordings.models.trajectory import JointTrajectory
 
@@ -56,7 +61,12 @@ class Driver(ABC):
 
     @abstractmethod
     def stop(self) -> None:
-        """Stop streaming and release the device (safe to call twice)."""
+        """Stop streaming and release the device (safe to call twice, and from another thread)."""
+
+    @property
+    @abstractmethod
+    def clock_info(self) -> ClockInfo:
+        """What the stamps count, valid after ``start``."""
 
     def __enter__(self) -> Driver:
         self.start()
@@ -80,6 +90,15 @@ class CameraDriver(Driver):
     @abstractmethod
     def depth_unit_m(self) -> float:
         """Metres per depth count."""
+
+    @property
+    def live(self) -> bool:
+        """True when the camera streams until :meth:`stop` (a real device), False when its frames end.
+
+        A capture stops a live camera when the robot's trajectory ends, and waits for the end of a
+        finite one (a simulation or a replay).
+        """
+        return True
 
     @abstractmethod
     def frames(self) -> Iterator[DepthFrame]:

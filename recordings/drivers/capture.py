@@ -7,6 +7,13 @@ states can never crowd out frames. In real time, a camera frame that finds no fr
 dropped and counted (the camera would not wait either); joint states are small and always wait.
 In simulated "fast" time nothing is dropped: the producers wait for the writer instead. The counts
 go into the recording (``/cellscan/capture``, a JSON ``std_msgs/String`` written last) and on screen.
+
+The robot's trajectory decides how long a capture lasts: when its joint states end, a live camera
+(one that streams until stopped) is stopped, the frames already queued are written, and the capture
+returns; a finite camera (simulation, replay) is read to its end. Before anything moves, the two
+drivers' clocks are checked to count the same timebase
+(:func:`~cellscan.recordings.drivers.clocks.check_clocks`), and both clocks are written to the
+recording on ``/cellscan/clocks``.
 """
 
 from __future__ import annotations
@@ -23,6 +30,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from cellscan.recordings.drivers.base import CameraDriver, DepthFrame, JointSample, RobotDriver
+from cellscan.recordings.drivers.clocks import ClockCheck, check_clocks
+from cellscan.recordings.drivers.errors import DriverError
 from cellscan.recordings.formats.errors import RecordingContentError
 from cellscan.recordings.formats.writer import RecordingWriter
 from cellscan.recordings.models.robot import RobotModel
@@ -31,9 +40,19 @@ from cellscan.recordings.models.trajectory import JointTrajectory
 DEPTH_TOPIC = "/camera/camera/depth/image_rect_raw"
 INFO_TOPIC = "/camera/camera/depth/camera_info"
 STATS_TOPIC = "/cellscan/capture"
+CLOCKS_TOPIC = "/cellscan/clocks"
+"""Both drivers' clocks as JSON (``ClockCheck.to_json``): what the stamps count, lags, offsets."""
 CAMERA_LINK = "camera_link"
-_DONE = object()
 JOINT_SLOTS = 4096
+CAMERA_STOP_TIMEOUT_S = 5.0
+"""How long a live camera may take to end its frames after the capture stops it."""
+
+
+@dataclass(frozen=True)
+class _Done:
+    """End marker a producer thread posts, naming itself."""
+
+    producer: str
 
 
 @dataclass
@@ -117,7 +136,7 @@ def _robot_loop(robot: RobotDriver, shared: _Shared) -> None:
         shared.items.put(sample)
 
 
-def _guard(target: Callable[..., None], shared: _Shared, *args: Any) -> Callable[[], None]:
+def _guard(target: Callable[..., None], shared: _Shared, name: str, *args: Any) -> Callable[[], None]:
     """Run a thread body, keep its exception for the main thread, and always signal completion."""
 
     def run() -> None:
@@ -126,7 +145,7 @@ def _guard(target: Callable[..., None], shared: _Shared, *args: Any) -> Callable
         except BaseException as exc:  # re-raised in the main thread
             shared.errors.append(exc)
         finally:
-            shared.items.put(_DONE)
+            shared.items.put(_Done(name))
 
     return run
 
@@ -155,7 +174,8 @@ class RecordingSink:
         robot_model: RobotModel,
         settings: CaptureSettings,
     ) -> None:
-        self.writer, self.camera, self.joint_names = writer, camera, robot.joint_names
+        self.writer, self.camera, self.robot = writer, camera, robot
+        self.joint_names = robot.joint_names
         self.robot_model, self.settings = robot_model, settings
 
     def begin(self, stamp_ns: int) -> None:
@@ -184,7 +204,9 @@ class RecordingSink:
             )
 
     def end(self, stats: CaptureStats, last_stamp_ns: int) -> None:
-        """Write the counts on /cellscan/capture."""
+        """Write both clocks (as they are at the end) on /cellscan/clocks, the counts on /cellscan/capture."""
+        clocks = ClockCheck(self.camera.clock_info, self.robot.clock_info)
+        self.writer.write_string(CLOCKS_TOPIC, last_stamp_ns, json.dumps(clocks.to_json(), sort_keys=True))
         self.writer.write_string(STATS_TOPIC, last_stamp_ns, json.dumps(asdict(stats), sort_keys=True))
 
 
@@ -228,6 +250,7 @@ def capture(
         The counts, also written to the recording on ``/cellscan/capture``.
 
     Raises:
+        DriverError: The two drivers' clocks cannot be related, or a driver failed.
         RecordingContentError: No depth frame was written.
     """
     sink = RecordingSink(writer, camera, robot, robot_model, settings)
@@ -248,19 +271,35 @@ def run_capture(
     settings: CaptureSettings = CaptureSettings(),
     on_frame: Callable[[CaptureStats], None] | None = None,
 ) -> CaptureStats:
-    """Execute ``trajectory`` while the camera and robot drivers stream into ``sinks``."""
+    """Execute ``trajectory`` while the camera and robot drivers stream into ``sinks``.
+
+    Raises:
+        DriverError: The clocks cannot be related, a driver failed, or a live camera did not stop.
+    """
+    check_clocks(camera.clock_info, robot.clock_info)
     shared = _Shared(items=queue.Queue(), frame_slots=threading.Semaphore(settings.queue_size))
     stop = threading.Event()
     t0 = time.perf_counter()
     robot.execute(trajectory)
     threads = [
-        threading.Thread(target=_guard(_camera_loop, shared, camera, shared, settings, stop), name="camera"),
-        threading.Thread(target=_guard(_robot_loop, shared, robot, shared), name="robot"),
+        threading.Thread(
+            target=_guard(_camera_loop, shared, "camera", camera, shared, settings, stop),
+            name="camera",
+            daemon=True,
+        ),
+        threading.Thread(
+            target=_guard(_robot_loop, shared, "robot", robot, shared), name="robot", daemon=True
+        ),
     ]
     for thread in threads:
         thread.start()
+
+    def stop_camera() -> None:
+        stop.set()
+        camera.stop()
+
     try:
-        last_stamp = _drain(shared, sinks, on_frame)
+        last_stamp = _drain(shared, sinks, on_frame, stop_camera if camera.live else None)
     finally:
         stop.set()
         camera.stop()
@@ -275,16 +314,35 @@ def run_capture(
 
 
 def _drain(
-    shared: _Shared, sinks: Sequence[CaptureSink], on_frame: Callable[[CaptureStats], None] | None
+    shared: _Shared,
+    sinks: Sequence[CaptureSink],
+    on_frame: Callable[[CaptureStats], None] | None,
+    stop_camera: Callable[[], None] | None,
 ) -> int:
-    """Hand queue items to the sinks until both producers are done; return the last stamp."""
-    done, last = 0, -1
-    while done < 2:
-        item = shared.items.get()
-        if item is _DONE:
-            done += 1
+    """Hand queue items to the sinks until both producers are done; return the last stamp.
+
+    ``stop_camera`` (for a live camera) is called when the robot is done; the camera must then end
+    within ``CAMERA_STOP_TIMEOUT_S``.
+    """
+    done: set[str] = set()
+    last = -1
+    deadline: float | None = None
+    while len(done) < 2:
+        try:
+            timeout = None if deadline is None else max(deadline - time.monotonic(), 0.0)
+            item = shared.items.get(timeout=timeout)
+        except queue.Empty:
+            raise DriverError(
+                f"capture: the camera kept streaming {CAMERA_STOP_TIMEOUT_S} s after it was stopped at the "
+                "end of the trajectory; its driver's stop() must end frames()"
+            ) from None
+        if isinstance(item, _Done):
+            done.add(item.producer)
             if shared.errors:
                 break
+            if item.producer == "robot" and "camera" not in done and stop_camera is not None:
+                stop_camera()
+                deadline = time.monotonic() + CAMERA_STOP_TIMEOUT_S
             continue
         if last < 0:
             for sink in sinks:
@@ -306,12 +364,17 @@ def _drain(
 
 
 def _drain_rest(shared: _Shared, threads: list[threading.Thread]) -> None:
-    """Unblock and join producers after an error or the end (they may wait for a free slot)."""
-    while any(t.is_alive() for t in threads):
+    """Unblock and join producers after an error or the end (they may wait for a free slot).
+
+    A producer still blocked in its driver ``CAMERA_STOP_TIMEOUT_S`` after the drivers were stopped is
+    left behind (the threads are daemons), so that a hung device cannot hang the capture.
+    """
+    deadline = time.monotonic() + CAMERA_STOP_TIMEOUT_S
+    while any(t.is_alive() for t in threads) and time.monotonic() < deadline:
         with contextlib.suppress(queue.Empty):
             item = shared.items.get(timeout=0.05)
             slots = shared.frame_slots if isinstance(item, DepthFrame) else shared.joint_slots
-            if item is not _DONE:
+            if not isinstance(item, _Done):
                 slots.release()
     for thread in threads:
-        thread.join()
+        thread.join(timeout=max(deadline - time.monotonic(), 0.0))

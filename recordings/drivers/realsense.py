@@ -1,17 +1,27 @@
 """Intel RealSense D415 depth camera through ``pyrealsense2`` (extra ``cellscan[realsense]``).
 
 The library is imported when :class:`RealSenseCamera` is constructed, never at module import. The pure
-parts (config validation, intrinsics and distortion mapping, timestamp conversion, frame conversion) are
-module functions that take plain objects, so they are tested without the library or a camera.
+parts (config validation, option checks, intrinsics and distortion mapping, timestamp conversion, frame
+conversion) are module functions that take plain objects, so they are tested without the library or a
+camera.
+
+Set-up at ``start``: the built-in visual preset (High Accuracy by default), then an optional
+advanced-mode preset JSON and disparity shift, then depth units (only where the camera lets them be
+set: a stock D415 reports them read-only), manual exposure, laser power and the emitter, each checked
+against the option's read-only flag and range before it is written, as librealsense would refuse it.
 
 Clocks: the driver turns librealsense's *global time* on. In that domain librealsense maps the camera's
-hardware clock onto the host system clock (ms since the Unix epoch, drift-corrected by periodic
-device-time queries); :class:`FrameClock` then subtracts the host's wall-minus-monotonic offset sampled at
-``start``, so :attr:`DepthFrame.stamp_ns` is on the host **monotonic** clock, the clock the robot
-driver stamps joint states with. A camera without global time reports the *hardware clock* (a 32-bit
-microsecond counter that wraps every ~71.6 min): those stamps are unwrapped and kept on the camera clock.
-*System time* (host arrival time, used when frame metadata is unavailable) is refused: its USB latency
-jitter would corrupt the robot-camera time alignment.
+hardware clock onto the host **wall** clock (ms since the Unix epoch, a regression over periodic
+device-time queries). It reports the *hardware clock* until that helper has its first sample, so
+``start`` waits (bounded by ``GLOBAL_TIME_WAIT_S``) for the first global-time frame and refuses a camera
+that never gets there. :class:`FrameClock` then subtracts the host's wall-minus-monotonic offset,
+resampled at every frame (so an NTP step of the wall clock does not move camera stamps against the
+robot's), which puts :attr:`DepthFrame.stamp_ns` on the host **monotonic** clock, the clock the robot
+driver maps its stamps onto. ``get_timestamp()`` marks the start of readout; where the frame carries the
+``frame_timestamp`` and ``sensor_timestamp`` metadata (mid-exposure, both on the camera clock) the
+stamp is moved to mid-exposure, and otherwise the exposure must be fixed, so that the lead of
+mid-exposure over readout stays constant (ingest's ``time_offset_s`` absorbs it). *System time* (host
+arrival time, used when frame metadata is unavailable) is refused.
 """
 
 from __future__ import annotations
@@ -20,7 +30,7 @@ import contextlib
 import json
 import math
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from cellscan.recordings.drivers.base import CameraDriver, DepthFrame
+from cellscan.recordings.drivers.clocks import HOST_MONOTONIC, ClockInfo, check_lag, lag_stats
 from cellscan.recordings.drivers.errors import DriverError, import_extra
 from cellscan.recordings.formats.errors import RecordingContentError
 from cellscan.recordings.models.camera import CameraIntrinsics
@@ -37,8 +48,8 @@ FRAME_ID = "camera_depth_optical_frame"
 
 D415_DEPTH_MODES: dict[tuple[int, int], frozenset[int]] = {
     (1280, 720): frozenset({6, 15, 30}),
-    (848, 480): frozenset({6, 15, 30, 60}),
-    (640, 480): frozenset({6, 15, 30, 60}),
+    (848, 480): frozenset({6, 15, 30, 60, 90}),
+    (640, 480): frozenset({6, 15, 30, 60, 90}),
 }
 """Supported (width, height) -> frame rates of the D415 depth stream (z16)."""
 
@@ -48,11 +59,26 @@ DEPTH_UNIT_RANGE_M = (1e-6, 0.01)
 DISPARITY_SHIFT_RANGE = (0, 511)
 """Range of the advanced-mode depth table's disparity shift."""
 
-HARDWARE_CLOCK_WRAP_MS = 2**32 / 1000.0
-"""Period of the D400 hardware clock (a 32-bit microsecond counter), ms."""
+VISUAL_PRESETS = ("custom", "default", "hand", "high_accuracy", "high_density", "medium_density")
+"""Names of ``rs.rs400_visual_preset`` values, the D400 built-in presets."""
 
 FRAME_TIMEOUT_MS = 5000
 """How long :meth:`RealSenseCamera.frames` waits for a frame before it reports the camera lost."""
+
+GLOBAL_TIME_WAIT_S = 3.0
+"""How long ``start`` waits for librealsense's global time (its helper samples every 100 ms)."""
+
+CLOCK_CHECK_FRAMES = 15
+"""Global-time frames whose arrival lag ``start`` measures, to check the camera clock against the host."""
+
+WALL_STEP_NS = 1_000_000
+"""A change of the host's wall-minus-monotonic offset this large between frames is a wall-clock step."""
+
+MID_EXPOSURE = "mid_exposure"
+"""Stamp point: mid-exposure, from the ``sensor_timestamp`` metadata."""
+
+READOUT_START = "readout_start"
+"""Stamp point: start of readout (``get_timestamp()``), at a fixed exposure."""
 
 _EXTRA = "realsense"
 
@@ -73,6 +99,12 @@ class RealSenseConfig:
         preset_json: Optional advanced-mode preset exported from realsense-viewer.
         serial: Serial number of the camera to open; ``None`` opens the first one found.
         disparity_shift: Optional disparity shift (lowers MinZ and MaxZ); applied after the preset.
+        visual_preset: Built-in preset applied first (``VISUAL_PRESETS``); ``None`` leaves the camera's.
+        exposure_us: Manual exposure, microseconds (short, against motion blur on a moving camera);
+            ``None`` turns auto-exposure on.
+        laser_power_mw: Projector power, milliwatts (the D415's most by default: a short exposure
+            needs the light); ``None`` leaves the preset's.
+        emitter_enabled: Projector on (the D415's texture for stereo matching on plain surfaces).
     """
 
     width: int = 848
@@ -82,6 +114,10 @@ class RealSenseConfig:
     preset_json: Path | None = None
     serial: str | None = None
     disparity_shift: int | None = None
+    visual_preset: str | None = "high_accuracy"
+    exposure_us: float | None = 8000.0
+    laser_power_mw: float | None = 360.0
+    emitter_enabled: bool = True
 
     def __post_init__(self) -> None:
         validate_config(self)
@@ -105,6 +141,15 @@ def validate_config(config: RealSenseConfig) -> None:
             raise DriverError(
                 f"realsense: disparity_shift is {config.disparity_shift}; expected {lo_d} to {hi_d}"
             )
+    if config.visual_preset is not None and config.visual_preset not in VISUAL_PRESETS:
+        raise DriverError(
+            f"realsense: visual_preset is {config.visual_preset!r}; expected one of "
+            f"{', '.join(VISUAL_PRESETS)}"
+        )
+    if config.exposure_us is not None and not config.exposure_us > 0:
+        raise DriverError(f"realsense: exposure_us is {config.exposure_us}; expected a positive exposure")
+    if config.laser_power_mw is not None and not config.laser_power_mw >= 0:
+        raise DriverError(f"realsense: laser_power_mw is {config.laser_power_mw}; expected 0 or more")
     if config.preset_json is not None:
         read_preset(config.preset_json)
 
@@ -144,6 +189,70 @@ def read_preset(path: Path) -> str:
             f"{path}: the RealSense preset is a JSON {type(content).__name__}; expected an object"
         )
     return text
+
+
+# --------------------------------------------------------------------------------------------------
+# Options
+
+
+def set_option_checked(sensor: Any, option: Any, name: str, value: float, label: str) -> float:
+    """Write a sensor option the way librealsense allows it, and read it back.
+
+    librealsense throws on an unsupported or read-only option and on a value outside the option's
+    range; checking first gives an error that names the option and the way out.
+
+    Args:
+        sensor: An ``rs.sensor`` (anything with the ``rs.options`` methods).
+        option: The ``rs.option`` value.
+        name: The option's name, for messages.
+        value: The value to write.
+        label: The camera, for messages.
+
+    Returns:
+        The value read back.
+
+    Raises:
+        DriverError: The option is unsupported, read-only or the value out of range.
+    """
+    if not sensor.supports(option):
+        raise DriverError(f"{label}: option {name} is not supported by this camera")
+    if sensor.is_option_read_only(option):
+        raise DriverError(f"{label}: option {name} is read-only on this camera; cannot set it to {value:g}")
+    limits = sensor.get_option_range(option)
+    if not float(limits.min) <= value <= float(limits.max):
+        raise DriverError(
+            f"{label}: {name} {value:g} is outside the camera's range {float(limits.min):g} to "
+            f"{float(limits.max):g}"
+        )
+    sensor.set_option(option, float(value))
+    return float(sensor.get_option(option))
+
+
+def apply_depth_units(sensor: Any, option: Any, requested_m: float, label: str) -> float:
+    """Set depth units where the camera allows it; otherwise accept them only if they already match.
+
+    librealsense makes ``depth_units`` writable on a D400 only in advanced mode with firmware 5.6.3.0
+    or later; a stock D415 reports it read-only (at 1 mm), and writing it throws.
+
+    Returns:
+        Metres per count, read back from the sensor (``get_depth_scale``).
+
+    Raises:
+        DriverError: Read-only units that differ from the request, or the read-back differs.
+    """
+    writable = bool(sensor.supports(option)) and not sensor.is_option_read_only(option)
+    if writable:
+        sensor.set_option(option, float(requested_m))
+    scale = float(sensor.get_depth_scale())
+    if abs(scale - requested_m) > 1e-3 * requested_m:
+        if not writable:
+            raise DriverError(
+                f"{label}: depth_units is read-only on this camera (advanced mode off, or firmware before "
+                f"5.6.3.0) and reads {scale:g} m; requested {requested_m:g} m: enable advanced mode or "
+                f"request {scale:g}"
+            )
+        raise DriverError(f"{label}: depth units read back as {scale} m; requested {requested_m} m")
+    return scale
 
 
 # --------------------------------------------------------------------------------------------------
@@ -240,67 +349,133 @@ def ms_to_ns(ms: float) -> int:
 
 
 def wall_minus_monotonic_ns() -> int:
-    """Host wall clock minus host monotonic clock, ns (sampled now)."""
-    return time.time_ns() - time.monotonic_ns()
+    """Host wall clock minus host monotonic clock, ns (sampled now, between two monotonic reads)."""
+    before = time.monotonic_ns()
+    wall = time.time_ns()
+    after = time.monotonic_ns()
+    return wall - (before + after) // 2
 
 
 class FrameClock:
-    """Converts librealsense frame timestamps (ms, per timestamp domain) to driver stamps (ns).
+    """Converts librealsense frame timestamps (ms, per timestamp domain) to host-monotonic ns.
 
-    One clock serves one stream: the first frame's domain is pinned and a change is an error, because
-    stamps of two domains cannot be mixed in one recording.
+    Frames on the hardware clock before the first global-time frame are warm-up (librealsense has not
+    yet mapped its clock) and get no stamp; after it, any other domain is an error, because stamps of
+    two domains cannot be mixed in one recording. The stamp point (mid-exposure or readout start) is
+    chosen at the first global-time frame and kept.
 
     Args:
-        wall_minus_monotonic_ns: Host wall-minus-monotonic offset, subtracted from global-time stamps.
+        wall_minus_monotonic: Returns the host's current wall-minus-monotonic offset, ns; sampled per frame.
+        fixed_exposure_us: The manual exposure, or ``None`` under auto-exposure (then frames must carry
+            the mid-exposure metadata).
     """
 
-    def __init__(self, wall_minus_monotonic_ns: int) -> None:
-        self._offset_ns = wall_minus_monotonic_ns
-        self._domain: str | None = None
-        self._last_ms: float | None = None
-        self._wraps = 0
+    def __init__(
+        self,
+        wall_minus_monotonic: Callable[[], int] = wall_minus_monotonic_ns,
+        fixed_exposure_us: float | None = None,
+    ) -> None:
+        self._offset = wall_minus_monotonic
+        self._fixed_exposure_us = fixed_exposure_us
+        self._global = False
+        self._last_offset: int | None = None
+        self.warmup_frames = 0
+        """Hardware-clock frames seen before global time."""
+        self.stamp_point: str | None = None
+        """``MID_EXPOSURE`` or ``READOUT_START`` (``None`` before the first global-time frame)."""
+        self.wall_steps_ns: list[int] = []
+        """Steps of the host's wall-minus-monotonic offset seen between frames."""
 
     @property
     def domain(self) -> str | None:
-        """The timestamp domain of the stream (``None`` before the first frame)."""
-        return self._domain
+        """``global_time`` once reached, ``hardware_clock`` while warming up, ``None`` before any frame."""
+        if self._global:
+            return "global_time"
+        return "hardware_clock" if self.warmup_frames else None
 
-    def to_ns(self, timestamp_ms: float, domain: Any) -> int:
-        """Stamp of a frame, ns.
+    def to_ns(self, timestamp_ms: float, domain: Any, readout_lead_us: float | None = None) -> int | None:
+        """Stamp of a frame on the host monotonic clock, ns; ``None`` for a warm-up frame.
 
         Args:
-            timestamp_ms: ``frame.get_timestamp()``.
+            timestamp_ms: ``frame.get_timestamp()`` (start of readout).
             domain: ``frame.get_frame_timestamp_domain()`` (or its name).
-
-        Returns:
-            Host monotonic ns (global time) or unwrapped camera-clock ns (hardware clock).
+            readout_lead_us: ``frame_timestamp`` minus ``sensor_timestamp`` metadata (how long readout
+                starts after mid-exposure), or ``None`` where the frame lacks them.
 
         Raises:
-            DriverError: System-time stamps, an unknown domain, or a domain change mid-stream.
+            DriverError: System-time stamps, an unknown domain, a fall-back from global time, or a frame
+                without the metadata its stamp point needs.
         """
         name = enum_name(domain)
-        if self._domain is None:
-            self._domain = name
-        elif name != self._domain:
-            raise DriverError(f"realsense: frame timestamp domain changed from {self._domain} to {name}")
-        if name == "global_time":
-            return ms_to_ns(timestamp_ms) - self._offset_ns
         if name == "hardware_clock":
-            return ms_to_ns(self._unwrap(timestamp_ms))
+            if self._global:
+                raise DriverError(
+                    "realsense: frame timestamp domain changed from global_time to hardware_clock"
+                )
+            self.warmup_frames += 1
+            return None
         if name == "system_time":
             raise DriverError(
                 "realsense: frames carry system_time stamps (host arrival time) because frame metadata is "
                 "unavailable; install the librealsense udev rules/metadata support (the PyPI wheel's "
                 "libusb backend has it)"
             )
-        raise DriverError(f"realsense: unknown frame timestamp domain {name!r}")
+        if name != "global_time":
+            raise DriverError(f"realsense: unknown frame timestamp domain {name!r}")
+        if not self._global:
+            self._global = True
+            self.stamp_point = self._choose_stamp_point(readout_lead_us)
+        ms = timestamp_ms
+        if self.stamp_point == MID_EXPOSURE:
+            if readout_lead_us is None:
+                raise DriverError(
+                    "realsense: a frame lacks the sensor_timestamp metadata the earlier frames had; "
+                    "check the metadata support"
+                )
+            ms = timestamp_ms - readout_lead_us / 1000.0
+        return ms_to_ns(ms) - self._sample_offset()
 
-    def _unwrap(self, ms: float) -> float:
-        # A jump back by more than half the period is the 32-bit counter wrapping, not reordering.
-        if self._last_ms is not None and ms < self._last_ms - HARDWARE_CLOCK_WRAP_MS / 2:
-            self._wraps += 1
-        self._last_ms = ms
-        return ms + self._wraps * HARDWARE_CLOCK_WRAP_MS
+    def _choose_stamp_point(self, readout_lead_us: float | None) -> str:
+        if readout_lead_us is not None:
+            return MID_EXPOSURE
+        if self._fixed_exposure_us is not None:
+            return READOUT_START
+        raise DriverError(
+            "realsense: frames carry no sensor_timestamp metadata and auto-exposure is on, so the stamp "
+            "(start of readout) would wander by up to half a frame against mid-exposure; install the "
+            "metadata support or set a manual exposure (exposure_us)"
+        )
+
+    def _sample_offset(self) -> int:
+        offset = self._offset()
+        if self._last_offset is not None and abs(offset - self._last_offset) > WALL_STEP_NS:
+            self.wall_steps_ns.append(offset - self._last_offset)
+        self._last_offset = offset
+        return offset
+
+    def describe(self) -> str:
+        """How the stamps are made, in words."""
+        point = {
+            MID_EXPOSURE: "mid-exposure (sensor_timestamp metadata)",
+            READOUT_START: f"start of readout at a fixed exposure of {self._fixed_exposure_us:g} us",
+        }.get(self.stamp_point or "", "not yet known")
+        return (
+            "librealsense global_time (camera clock mapped to the host wall clock) minus the host's "
+            f"wall-minus-monotonic offset sampled per frame; stamp point: {point}"
+        )
+
+
+def readout_lead_us(frame: Any, metadata: Any) -> float | None:
+    """``frame_timestamp`` minus ``sensor_timestamp`` metadata of a frame, us (``None`` without them).
+
+    Args:
+        frame: An ``rs.frame``.
+        metadata: ``rs.frame_metadata_value`` (the enum with ``frame_timestamp`` and ``sensor_timestamp``).
+    """
+    start, mid = metadata.frame_timestamp, metadata.sensor_timestamp
+    if not (frame.supports_frame_metadata(start) and frame.supports_frame_metadata(mid)):
+        return None
+    return float(frame.get_frame_metadata(start)) - float(frame.get_frame_metadata(mid))
 
 
 def depth_from_buffer(buf: Any, width: int, height: int, stride_bytes: int | None = None) -> np.ndarray:
@@ -328,15 +503,26 @@ def depth_from_buffer(buf: Any, width: int, height: int, stride_bytes: int | Non
     return raw.reshape(height, stride)[:, : 2 * width].view("<u2").astype(np.uint16)
 
 
-def depth_frame_from(frame: Any, clock: FrameClock) -> DepthFrame:
+def depth_frame_from(frame: Any, clock: FrameClock, metadata: Any = None) -> DepthFrame | None:
     """Convert an ``rs.depth_frame`` (or an object with its getters) to a :class:`DepthFrame`.
+
+    Args:
+        frame: The depth frame.
+        clock: The stream's clock.
+        metadata: ``rs.frame_metadata_value``, to read the mid-exposure metadata; ``None`` skips it.
+
+    Returns:
+        The frame, or ``None`` for a warm-up frame still on the hardware clock.
 
     Raises:
         DriverError: A bad buffer or timestamp domain.
     """
+    lead = None if metadata is None else readout_lead_us(frame, metadata)
+    stamp_ns = clock.to_ns(float(frame.get_timestamp()), frame.get_frame_timestamp_domain(), lead)
+    if stamp_ns is None:
+        return None
     width, height = int(frame.get_width()), int(frame.get_height())
     depth = depth_from_buffer(frame.get_data(), width, height, int(frame.get_stride_in_bytes()))
-    stamp_ns = clock.to_ns(float(frame.get_timestamp()), frame.get_frame_timestamp_domain())
     return DepthFrame(stamp_ns=stamp_ns, depth=depth, sequence=int(frame.get_frame_number()))
 
 
@@ -348,20 +534,29 @@ class RealSenseCamera(CameraDriver):
     """A D415 streaming depth through librealsense.
 
     Args:
-        config: Stream settings (defaults: 848x480 at 30 fps, 1 mm depth units).
+        config: Stream settings (defaults: 848x480 at 30 fps, 1 mm depth units, High Accuracy preset,
+            8 ms manual exposure).
+        wall_minus_monotonic: The host offset source (replaceable for tests).
 
     Raises:
         DriverError: pyrealsense2 is not installed (``pip install 'cellscan[realsense]'``).
     """
 
-    def __init__(self, config: RealSenseConfig | None = None) -> None:
+    def __init__(
+        self,
+        config: RealSenseConfig | None = None,
+        wall_minus_monotonic: Callable[[], int] = wall_minus_monotonic_ns,
+    ) -> None:
         self._config = RealSenseConfig() if config is None else config
         self._rs: Any = import_extra("pyrealsense2", _EXTRA)
+        self._wall_minus_monotonic = wall_minus_monotonic
         self._pipeline: Any = None
         self._intrinsics: CameraIntrinsics | None = None
         self._depth_unit_m = self._config.depth_unit_m
-        self._clock = FrameClock(0)
+        self._clock = FrameClock(wall_minus_monotonic, self._config.exposure_us)
+        self._lag: tuple[int, int, int] | None = None
         self._serial = ""
+        self._settings: dict[str, float] = {}
 
     @property
     def config(self) -> RealSenseConfig:
@@ -382,14 +577,47 @@ class RealSenseCamera(CameraDriver):
 
     @property
     def timestamp_domain(self) -> str | None:
-        """Timestamp domain of the frames so far (``global_time`` or ``hardware_clock``)."""
+        """Timestamp domain of the frames so far (``global_time`` after ``start``)."""
         return self._clock.domain
 
+    @property
+    def settings(self) -> dict[str, float]:
+        """Option values read back from the camera at ``start`` (name -> value)."""
+        return dict(self._settings)
+
+    @property
+    def serial(self) -> str:
+        """Serial number of the opened camera (empty before ``start``)."""
+        return self._serial
+
+    @property
+    def clock_info(self) -> ClockInfo:
+        """Host-monotonic stamps, with the arrival lag measured at ``start`` and any wall-clock steps."""
+        notes: tuple[str, ...] = ()
+        steps = self._clock.wall_steps_ns
+        if steps:
+            worst = max(steps, key=abs) / 1e6
+            notes = (
+                f"the host wall clock stepped {len(steps)} time(s), at most {worst:+.1f} ms; librealsense's "
+                "global time follows a step over its regression window (about 15 s), so frames in that "
+                "window are stamped less accurately",
+            )
+        samples, latency, spread = self._lag if self._lag is not None else (0, None, None)
+        return ClockInfo(
+            timebase=HOST_MONOTONIC,
+            source=self._clock.describe(),
+            samples=samples,
+            latency_ns=latency,
+            spread_ns=spread,
+            notes=notes,
+        )
+
     def start(self) -> None:
-        """Open the camera, apply the preset and options, and start the depth stream.
+        """Open the camera, apply the presets and options, start the stream and wait for global time.
 
         Raises:
-            DriverError: No (matching) camera, USB 2 link, advanced mode off, or librealsense failed.
+            DriverError: No (matching) camera, USB 2 link, an option the camera refuses, no global time
+                within ``GLOBAL_TIME_WAIT_S``, camera and host clocks that disagree, or librealsense failed.
         """
         if self._pipeline is not None:
             return
@@ -397,18 +625,19 @@ class RealSenseCamera(CameraDriver):
         device = self._find_device(context)
         self._configure(device)
         pipeline, profile = self._start_pipeline(context)
+        self._clock = FrameClock(self._wall_minus_monotonic, self._config.exposure_us)
+        self._pipeline = pipeline
         try:
             self._intrinsics = intrinsics_from_rs(
                 self._call("read the intrinsics", self._read_intrinsics, profile)
             )
+            self._settle_clock()
         except DriverError:
-            pipeline.stop()
+            self.stop()
             raise
-        self._clock = FrameClock(wall_minus_monotonic_ns())
-        self._pipeline = pipeline
 
     def stop(self) -> None:
-        """Stop the depth stream (safe to call twice)."""
+        """Stop the depth stream (safe to call twice, and while another thread reads frames)."""
         pipeline, self._pipeline = self._pipeline, None
         if pipeline is not None:
             # RuntimeError: already stopped (device unplugged), nothing left to release.
@@ -423,20 +652,55 @@ class RealSenseCamera(CameraDriver):
         """
         if self._pipeline is None:
             raise DriverError("realsense: frames() needs a started camera; call start() first")
+        while (item := self._next_frame()) is not None:
+            frame, _ = item
+            if frame is not None:
+                yield frame
+
+    # ----------------------------------------------------------------------------------------------
+    # Frames
+
+    def _next_frame(self) -> tuple[DepthFrame | None, int] | None:
+        """The next depth frame and its host arrival (ns); ``None`` once stopped."""
         while (pipeline := self._pipeline) is not None:
             try:
                 ok, frameset = pipeline.try_wait_for_frames(FRAME_TIMEOUT_MS)
             except RuntimeError:
                 ok, frameset = False, None  # stop() from another thread interrupts the wait
+            arrival = time.monotonic_ns()
             if self._pipeline is None:
-                return
+                return None
             if not ok:
                 raise DriverError(
                     f"{self._label}: no depth frame within {FRAME_TIMEOUT_MS} ms; check the USB 3 connection"
                 )
             depth = frameset.get_depth_frame()
             if depth:  # an empty frame (no depth in this set) is falsy
-                yield depth_frame_from(depth, self._clock)
+                return depth_frame_from(depth, self._clock, self._rs.frame_metadata_value), arrival
+        return None
+
+    def _settle_clock(self) -> None:
+        """Wait for global time, then measure how far frames arrive behind their stamps."""
+        deadline = time.monotonic() + GLOBAL_TIME_WAIT_S
+        arrivals: list[int] = []
+        stamps: list[int] = []
+        while len(stamps) < CLOCK_CHECK_FRAMES:
+            item = self._next_frame()
+            if item is None:
+                raise DriverError(f"{self._label}: stopped while checking the clock")
+            frame, arrival = item
+            if frame is not None:
+                arrivals.append(arrival)
+                stamps.append(frame.stamp_ns)
+            elif time.monotonic() > deadline:
+                raise DriverError(
+                    f"{self._label}: frames stayed on hardware_clock for {GLOBAL_TIME_WAIT_S} s "
+                    f"({self._clock.warmup_frames} frames): librealsense's global time never became ready, "
+                    "so camera stamps cannot be related to the robot's; update the firmware and librealsense"
+                )
+        latency, spread = lag_stats(arrivals, stamps)
+        self._lag = (len(stamps), latency, spread)
+        check_lag("camera", self.clock_info)
 
     # ----------------------------------------------------------------------------------------------
     # start() steps
@@ -479,6 +743,12 @@ class RealSenseCamera(CameraDriver):
 
     def _configure(self, device: Any) -> None:
         rs, config = self._rs, self._config
+        sensor = self._call("open the depth sensor", device.first_depth_sensor)
+        self._settings = {}
+        # The built-in preset first: it resets exposure, laser power and depth units.
+        if config.visual_preset is not None:
+            preset = float(int(getattr(rs.rs400_visual_preset, config.visual_preset)))
+            self._set(sensor, "visual_preset", preset)
         if config.preset_json is not None or config.disparity_shift is not None:
             advanced = self._advanced_mode(device)
             if config.preset_json is not None:
@@ -487,18 +757,33 @@ class RealSenseCamera(CameraDriver):
                 table = self._call("read the depth table", advanced.get_depth_table)
                 table.disparityShift = config.disparity_shift
                 self._call("set the disparity shift", advanced.set_depth_table, table)
-        sensor = self._call("open the depth sensor", device.first_depth_sensor)
-        # After the preset, because a preset carries its own depth units.
-        self._call("set depth units", sensor.set_option, rs.option.depth_units, config.depth_unit_m)
-        self._depth_unit_m = float(self._call("read depth units", sensor.get_depth_scale))
-        if abs(self._depth_unit_m - config.depth_unit_m) > 1e-3 * config.depth_unit_m:
-            raise DriverError(
-                f"{self._label}: depth units read back as {self._depth_unit_m} m; "
-                f"requested {config.depth_unit_m} m"
-            )
-        if sensor.supports(rs.option.global_time_enabled):
-            # Global time keeps stamps drift-corrected against the host clock (see the module docstring).
-            self._call("enable global time", sensor.set_option, rs.option.global_time_enabled, 1.0)
+        # After the presets, because a preset carries its own depth units.
+        self._depth_unit_m = self._call(
+            "set depth units",
+            apply_depth_units,
+            sensor,
+            rs.option.depth_units,
+            config.depth_unit_m,
+            self._label,
+        )
+        self._settings["depth_units"] = self._depth_unit_m
+        if config.exposure_us is not None:
+            self._set(sensor, "enable_auto_exposure", 0.0)
+            self._set(sensor, "exposure", config.exposure_us)
+        else:
+            self._set(sensor, "enable_auto_exposure", 1.0)
+        if config.laser_power_mw is not None:
+            self._set(sensor, "laser_power", config.laser_power_mw)
+        self._set(sensor, "emitter_enabled", 1.0 if config.emitter_enabled else 0.0)
+        # Global time puts frame stamps on the host clock (see the module docstring); without it the
+        # camera's stamps cannot be related to the robot's.
+        self._set(sensor, "global_time_enabled", 1.0)
+
+    def _set(self, sensor: Any, name: str, value: float) -> None:
+        option = getattr(self._rs.option, name)
+        self._settings[name] = self._call(
+            f"set {name}", set_option_checked, sensor, option, name, value, self._label
+        )
 
     def _advanced_mode(self, device: Any) -> Any:
         advanced = self._call("open advanced mode", self._rs.rs400_advanced_mode, device)

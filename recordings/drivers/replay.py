@@ -18,6 +18,7 @@ from typing import Literal
 import numpy as np
 
 from cellscan.recordings.drivers.base import CameraDriver, DepthFrame, JointSample, RobotDriver
+from cellscan.recordings.drivers.clocks import ClockInfo
 from cellscan.recordings.formats.depth import decode_depth, default_depth_scale
 from cellscan.recordings.formats.errors import RecordingContentError
 from cellscan.recordings.formats.reader import open_recording
@@ -27,6 +28,9 @@ from cellscan.recordings.models.camera import CameraIntrinsics
 from cellscan.recordings.models.trajectory import JointTrajectory
 
 ReplayPace = Literal["recorded", "fast"]
+
+RECORDED = "recording"
+"""Timebase of replayed stamps: whatever the replayed recording's stamps count."""
 
 
 @dataclass
@@ -79,6 +83,16 @@ class ReplayCamera(CameraDriver):
     def stop(self) -> None:
         """Stop replaying."""
         self._stop.set()
+
+    @property
+    def clock_info(self) -> ClockInfo:
+        """The recording's own stamps."""
+        return ClockInfo(timebase=RECORDED, source=f"depth stamps of {self.recording}")
+
+    @property
+    def live(self) -> bool:
+        """A replay ends with the recording."""
+        return False
 
     @property
     def intrinsics(self) -> CameraIntrinsics:
@@ -135,6 +149,11 @@ class ReplayRobot(RobotDriver):
         """Stop replaying."""
         self._stop.set()
         self._go.set()
+
+    @property
+    def clock_info(self) -> ClockInfo:
+        """The recording's own stamps."""
+        return ClockInfo(timebase=RECORDED, source=f"joint-state stamps of {self.recording}")
 
     @property
     def joint_names(self) -> tuple[str, ...]:

@@ -24,11 +24,15 @@ from typing import Any, Literal
 import numpy as np
 
 from cellscan.recordings.drivers.base import CameraDriver, DepthFrame, JointSample, RobotDriver
+from cellscan.recordings.drivers.clocks import ClockInfo
 from cellscan.recordings.formats.errors import RecordingContentError
 from cellscan.recordings.models.camera import CameraIntrinsics
 from cellscan.recordings.models.robot import RobotModel
 from cellscan.recordings.models.trajectory import JointTrajectory
 from cellscan.recordings.sim.depth_camera import DepthNoiseModel, SimulatedDepthCamera
+
+SIMULATED = "simulated"
+"""Timebase of the simulated cell: its camera and robot clocks differ only by the simulated offset."""
 
 Pace = Literal["fast", "realtime"]
 
@@ -174,6 +178,11 @@ class SimulatedRobot(RobotDriver):
         """Stop reporting."""
         self._stop.set()
 
+    @property
+    def clock_info(self) -> ClockInfo:
+        """The simulated robot clock."""
+        return ClockInfo(timebase=SIMULATED, source="simulated robot clock")
+
     def execute(self, trajectory: JointTrajectory) -> None:
         """Start the motion."""
         self.cell.execute(trajectory)
@@ -215,6 +224,16 @@ class SimulatedCamera(CameraDriver):
     def stop(self) -> None:
         """Stop rendering."""
         self._stop.set()
+
+    @property
+    def clock_info(self) -> ClockInfo:
+        """The simulated camera clock (the robot clock minus the simulated time offset)."""
+        return ClockInfo(timebase=SIMULATED, source="simulated camera clock")
+
+    @property
+    def live(self) -> bool:
+        """The simulated camera's frames end with the trajectory."""
+        return False
 
     def frames(self) -> Iterator[DepthFrame]:
         """Frames whose instants fall inside the trajectory, stamped on the camera clock."""

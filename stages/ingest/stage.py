@@ -17,6 +17,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from cellscan.recordings.drivers.capture import CLOCKS_TOPIC
 from cellscan.recordings.errors import RecordingError
 from cellscan.recordings.formats.depth import decode_depth, default_depth_scale
 from cellscan.recordings.formats.reader import Recording, open_recording
@@ -158,9 +159,12 @@ def ingest(
 
 def _read_metadata(rec: Recording, topics: TopicChoice) -> _Metadata:
     meta = _Metadata()
-    for message in rec.messages(topics.metadata_topics()):
+    names = topics.metadata_topics() + ([CLOCKS_TOPIC] if CLOCKS_TOPIC in rec.topics else [])
+    for message in rec.messages(names):
         where = f"{rec.path}: {message.topic}"
-        if message.topic == topics.camera_info:
+        if message.topic == CLOCKS_TOPIC:
+            _check_clocks(str(message.msg.data), where)
+        elif message.topic == topics.camera_info:
             _add_camera_info(meta, message.msg, where)
         elif message.topic == topics.joint_states:
             meta.joints.add(message.msg, message.log_time_ns, where)
@@ -171,6 +175,22 @@ def _read_metadata(rec: Recording, topics: TopicChoice) -> _Metadata:
         elif message.topic == topics.depth_units:
             meta.depth_units = float(message.msg.data)
     return meta
+
+
+def _check_clocks(text: str, where: str) -> None:
+    """Refuse a capture whose camera and joint-state stamps count different clocks."""
+    try:
+        clocks = json.loads(text)
+        camera, robot = clocks["camera"]["timebase"], clocks["robot"]["timebase"]
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise IngestError(
+            f"{where}: not the capture's clock record (JSON with camera.timebase and robot.timebase)"
+        ) from exc
+    if camera != robot:
+        raise IngestError(
+            f"{where}: camera stamps count {camera} but joint states count {robot}; the clocks cannot be "
+            "related, so no frame can be posed (re-capture with both on one clock)"
+        )
 
 
 def _add_camera_info(meta: _Metadata, msg: Any, where: str) -> None:

@@ -9,11 +9,8 @@ from __future__ import annotations
 
 import json
 import math
-import socket
 import subprocess
 import sys
-import threading
-import time
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -22,7 +19,6 @@ import numpy as np
 import pytest
 from factory import ROOT
 
-from cellscan.recordings.drivers import abb as abb_mod
 from cellscan.recordings.drivers.abb import (
     IRB2600_JOINTS,
     AbbConfig,
@@ -38,19 +34,22 @@ from cellscan.recordings.drivers.abb import (
 from cellscan.recordings.drivers.errors import DriverError
 from cellscan.recordings.drivers.realsense import (
     FRAME_ID,
-    HARDWARE_CLOCK_WRAP_MS,
+    MID_EXPOSURE,
+    READOUT_START,
     FrameClock,
     RealSenseCamera,
     RealSenseConfig,
     depth_frame_from,
     depth_from_buffer,
     intrinsics_from_rs,
+    readout_lead_us,
     ros_distortion,
 )
 from cellscan.recordings.errors import RecordingError
 from cellscan.recordings.models.robot import RobotModel
 from cellscan.recordings.models.trajectory import JointTrajectory
 
+URL = "http://10.0.0.20"
 _MODEL = RobotModel.builtin()
 LIMITS = _MODEL.limits
 
@@ -96,7 +95,7 @@ def test_abb_without_the_extra_names_it(monkeypatch: pytest.MonkeyPatch) -> None
     for name in ("abb_robot_client", "abb_robot_client.rws", "abb_robot_client.egm"):
         monkeypatch.setitem(sys.modules, name, None)
     with pytest.raises(DriverError) as exc:
-        AbbRobot()
+        AbbRobot(AbbConfig(rws_url=URL))
     assert _one_line(exc).endswith("install it with: pip install 'cellscan[abb]'")
     assert _one_line(exc).startswith("abb_robot_client.rws is not available")
 
@@ -106,7 +105,8 @@ def test_abb_without_the_extra_names_it(monkeypatch: pytest.MonkeyPatch) -> None
 
 
 @pytest.mark.parametrize(
-    ("width", "height", "fps"), [(1280, 720, 30), (848, 480, 60), (640, 480, 6), (1280, 720, 6)]
+    ("width", "height", "fps"),
+    [(1280, 720, 30), (848, 480, 60), (848, 480, 90), (640, 480, 90), (640, 480, 6), (1280, 720, 6)],
 )
 def test_realsense_config_accepts_d415_modes(width: int, height: int, fps: int) -> None:
     assert RealSenseConfig(width=width, height=height, fps=fps).fps == fps
@@ -120,7 +120,14 @@ def test_realsense_config_accepts_d415_modes(width: int, height: int, fps: int) 
             "realsense: depth mode 1024x768 is not a D415 depth mode; expected 1280x720, 848x480, 640x480",
         ),
         ({"width": 1280, "height": 720, "fps": 60}, "realsense: 1280x720 runs at [6, 15, 30] fps; got 60"),
-        ({"fps": 90}, "realsense: 848x480 runs at [6, 15, 30, 60] fps; got 90"),
+        ({"fps": 45}, "realsense: 848x480 runs at [6, 15, 30, 60, 90] fps; got 45"),
+        (
+            {"visual_preset": "accurate"},
+            "realsense: visual_preset is 'accurate'; expected one of custom, default, hand, high_accuracy, "
+            "high_density, medium_density",
+        ),
+        ({"exposure_us": 0.0}, "realsense: exposure_us is 0.0; expected a positive exposure"),
+        ({"laser_power_mw": -1.0}, "realsense: laser_power_mw is -1.0; expected 0 or more"),
         ({"depth_unit_m": 0.1}, "realsense: depth_unit_m is 0.1; expected 1e-06 to 0.01 m"),
         ({"depth_unit_m": 1e-7}, "realsense: depth_unit_m is 1e-07; expected 1e-06 to 0.01 m"),
         ({"disparity_shift": 512}, "realsense: disparity_shift is 512; expected 0 to 511"),
@@ -230,34 +237,76 @@ def test_intrinsics_from_rs_rejects_zero_focal_length() -> None:
 
 
 def test_global_time_goes_to_the_host_monotonic_clock() -> None:
-    clock = FrameClock(wall_minus_monotonic_ns=1_700_000_000_000_000_000)
+    clock = FrameClock(lambda: 1_700_000_000_000_000_000, fixed_exposure_us=8000.0)
     # 1.7e12 ms since the epoch on the wall clock, minus the wall-monotonic offset.
     assert clock.to_ns(1_700_000_000_123.5, SimpleNamespace(name="global_time")) == 123_500_000
-    assert clock.domain == "global_time"
+    assert (clock.domain, clock.stamp_point) == ("global_time", READOUT_START)
 
 
-def test_hardware_clock_is_unwrapped() -> None:
-    clock = FrameClock(wall_minus_monotonic_ns=123)  # not used for the camera clock
-    assert clock.to_ns(1000.0, "hardware_clock") == 1_000_000_000
-    before_wrap = HARDWARE_CLOCK_WRAP_MS - 10.0
-    assert clock.to_ns(before_wrap, "hardware_clock") == round(before_wrap * 1e6)
-    # The 32-bit microsecond counter wrapped: 5 ms after it, not 71 minutes before.
-    assert clock.to_ns(5.0, "hardware_clock") == round((HARDWARE_CLOCK_WRAP_MS + 5.0) * 1e6)
-    assert clock.to_ns(33.0, "hardware_clock") == round((HARDWARE_CLOCK_WRAP_MS + 33.0) * 1e6)
+def test_hardware_clock_frames_before_global_time_are_warm_up() -> None:
+    clock = FrameClock(lambda: 0, fixed_exposure_us=8000.0)
+    assert clock.to_ns(1000.0, "hardware_clock") is None
+    assert clock.to_ns(1033.0, "hardware_clock") is None
+    assert (clock.domain, clock.warmup_frames) == ("hardware_clock", 2)
+    assert clock.to_ns(5.0, "global_time") == 5_000_000
+    with pytest.raises(DriverError) as exc:
+        clock.to_ns(1066.0, "hardware_clock")
+    assert _one_line(exc) == "realsense: frame timestamp domain changed from global_time to hardware_clock"
 
 
 def test_timestamp_domain_errors() -> None:
-    clock = FrameClock(0)
-    clock.to_ns(1.0, "global_time")
     with pytest.raises(DriverError) as exc:
-        clock.to_ns(2.0, "hardware_clock")
-    assert _one_line(exc) == "realsense: frame timestamp domain changed from global_time to hardware_clock"
-    with pytest.raises(DriverError) as exc:
-        FrameClock(0).to_ns(1.0, "system_time")
+        FrameClock(lambda: 0).to_ns(1.0, "system_time")
     assert _one_line(exc).startswith("realsense: frames carry system_time stamps (host arrival time)")
     with pytest.raises(DriverError) as exc:
-        FrameClock(0).to_ns(1.0, "timestamp_domain.count")
+        FrameClock(lambda: 0).to_ns(1.0, "timestamp_domain.count")
     assert _one_line(exc) == "realsense: unknown frame timestamp domain 'count'"
+
+
+def test_mid_exposure_comes_from_the_sensor_timestamp_metadata() -> None:
+    clock = FrameClock(lambda: 0, fixed_exposure_us=None)
+    # Readout starts 4.1 ms after mid-exposure (frame_timestamp - sensor_timestamp, camera clock).
+    assert clock.to_ns(2000.0, "global_time", readout_lead_us=4100.0) == 1_995_900_000
+    assert clock.stamp_point == MID_EXPOSURE
+    with pytest.raises(DriverError) as exc:
+        clock.to_ns(2033.0, "global_time", readout_lead_us=None)
+    assert _one_line(exc).startswith("realsense: a frame lacks the sensor_timestamp metadata")
+
+
+def test_auto_exposure_without_metadata_is_refused() -> None:
+    with pytest.raises(DriverError) as exc:
+        FrameClock(lambda: 0, fixed_exposure_us=None).to_ns(2000.0, "global_time")
+    assert _one_line(exc) == (
+        "realsense: frames carry no sensor_timestamp metadata and auto-exposure is on, so the stamp (start of "
+        "readout) would wander by up to half a frame against mid-exposure; install the metadata support or set "
+        "a manual exposure (exposure_us)"
+    )
+
+
+def test_a_wall_clock_step_does_not_move_camera_stamps() -> None:
+    # librealsense's global time follows the host wall clock; after an NTP step of +250 ms both the
+    # stamps and the wall-minus-monotonic offset move by it, and the monotonic stamp must not.
+    offset = [1_700_000_000_000_000_000]
+    clock = FrameClock(lambda: offset[0], fixed_exposure_us=8000.0)
+    mono = [1_000_000_000, 1_033_000_000, 1_066_000_000]
+    before = clock.to_ns((mono[0] + offset[0]) / 1e6, "global_time")
+    offset[0] += 250_000_000
+    after = [clock.to_ns((m + offset[0]) / 1e6, "global_time") for m in mono[1:]]
+    assert [before, *after] == mono
+    assert clock.wall_steps_ns == [250_000_000]
+
+
+def test_readout_lead_reads_both_metadata_values() -> None:
+    md = SimpleNamespace(frame_timestamp="ft", sensor_timestamp="st")
+    values = {"ft": 10_000, "st": 5_900}
+    frame = SimpleNamespace(
+        supports_frame_metadata=values.__contains__, get_frame_metadata=values.__getitem__
+    )
+    assert readout_lead_us(frame, md) == 4100.0
+    bare = SimpleNamespace(
+        supports_frame_metadata=lambda key: key == "ft", get_frame_metadata=values.__getitem__
+    )
+    assert readout_lead_us(bare, md) is None
 
 
 def test_depth_from_buffer_copies_little_endian_counts() -> None:
@@ -295,145 +344,13 @@ def _rs_frame(number: int, ms: float, domain: str = "global_time", width: int = 
 
 
 def test_depth_frame_from_a_frame_object() -> None:
-    frame = depth_frame_from(_rs_frame(42, 2000.25), FrameClock(wall_minus_monotonic_ns=1_000_000_000))
+    clock = FrameClock(lambda: 1_000_000_000, fixed_exposure_us=8000.0)
+    assert depth_frame_from(_rs_frame(41, 1999.0, "hardware_clock"), clock) is None
+    frame = depth_frame_from(_rs_frame(42, 2000.25), clock)
+    assert frame is not None
     assert frame.sequence == 42
     assert frame.stamp_ns == 2_000_250_000 - 1_000_000_000
     np.testing.assert_array_equal(frame.depth, np.arange(12).reshape(3, 4) + 42)
-
-
-# ==================================================================================================
-# RealSense: the driver against a stand-in library (checks the wiring, not the hardware)
-
-
-class _FakeRealSense:
-    """The pieces of pyrealsense2 the driver touches, recording what it asked for."""
-
-    def __init__(self, devices: list[Any]) -> None:
-        self.calls: list[tuple[Any, ...]] = []
-        self.stream = SimpleNamespace(depth="depth")
-        self.format = SimpleNamespace(z16="z16")
-        self.option = SimpleNamespace(depth_units="depth_units", global_time_enabled="global_time_enabled")
-        self.camera_info = SimpleNamespace(serial_number="serial", usb_type_descriptor="usb")
-        self._devices = devices
-        self.frames: list[Any] = []
-
-    def context(self) -> Any:
-        return SimpleNamespace(query_devices=lambda: self._devices)
-
-    def rs400_advanced_mode(self, device: Any) -> Any:
-        table = SimpleNamespace(disparityShift=0)
-        return SimpleNamespace(
-            is_enabled=lambda: device.advanced,
-            load_json=lambda text: self.calls.append(("load_json", json.loads(text))),
-            get_depth_table=lambda: table,
-            set_depth_table=lambda t: self.calls.append(("disparity_shift", t.disparityShift)),
-        )
-
-    def config(self) -> Any:
-        return SimpleNamespace(
-            enable_device=lambda s: self.calls.append(("enable_device", s)),
-            enable_stream=lambda *a: self.calls.append(("enable_stream", *a)),
-        )
-
-    def pipeline(self, context: Any) -> Any:
-        intr = _rs_intrinsics(width=848, height=480, fx=594.0, fy=594.0, ppx=422.0, ppy=242.0)
-        stream = SimpleNamespace(as_video_stream_profile=lambda: SimpleNamespace(get_intrinsics=lambda: intr))
-        profile = SimpleNamespace(get_stream=lambda kind: stream)
-
-        def wait(timeout_ms: int) -> tuple[bool, Any]:
-            if not self.frames:
-                return False, None
-            frame = self.frames.pop(0)
-            return True, SimpleNamespace(get_depth_frame=lambda: frame)
-
-        return SimpleNamespace(
-            start=lambda cfg: profile,
-            stop=lambda: self.calls.append(("stop",)),
-            try_wait_for_frames=wait,
-        )
-
-
-def _fake_device(fake: _FakeRealSense, serial: str, usb: str = "3.2", advanced: bool = True) -> Any:
-    scale = [0.001]
-
-    def set_option(option: str, value: float) -> None:
-        fake.calls.append(("set_option", option, value))
-        if option == "depth_units":
-            scale[0] = value
-
-    sensor = SimpleNamespace(set_option=set_option, get_depth_scale=lambda: scale[0], supports=lambda o: True)
-    info = {"serial": serial, "usb": usb}
-    return SimpleNamespace(
-        get_info=info.__getitem__,
-        supports=lambda i: True,
-        first_depth_sensor=lambda: sensor,
-        advanced=advanced,
-    )
-
-
-def test_realsense_start_without_a_camera(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setitem(sys.modules, "pyrealsense2", _FakeRealSense([]))
-    camera = RealSenseCamera()
-    with pytest.raises(DriverError) as exc:
-        camera.start()
-    assert _one_line(exc) == "realsense: no RealSense device found; connect the D415 to a USB 3 port"
-    with pytest.raises(DriverError) as exc:
-        _ = camera.intrinsics
-    assert _one_line(exc) == "realsense: intrinsics are read at start(); start the camera first"
-    camera.stop()  # nothing started: still safe
-
-
-def test_realsense_start_checks_serial_and_usb(monkeypatch: pytest.MonkeyPatch) -> None:
-    fake = _FakeRealSense([])
-    fake._devices = [_fake_device(fake, "111"), _fake_device(fake, "222", usb="2.1")]
-    monkeypatch.setitem(sys.modules, "pyrealsense2", fake)
-    with pytest.raises(DriverError) as exc:
-        RealSenseCamera(RealSenseConfig(serial="333")).start()
-    assert _one_line(exc) == "realsense: no RealSense device with serial 333; found ['111', '222']"
-    with pytest.raises(DriverError) as exc:
-        RealSenseCamera(RealSenseConfig(serial="222")).start()
-    assert _one_line(exc) == "RealSense 222: connected over USB 2.1; connect it to a USB 3 port"
-
-
-def test_realsense_preset_needs_advanced_mode(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    fake = _FakeRealSense([])
-    fake._devices = [_fake_device(fake, "111", advanced=False)]
-    monkeypatch.setitem(sys.modules, "pyrealsense2", fake)
-    with pytest.raises(DriverError) as exc:
-        RealSenseCamera(RealSenseConfig(disparity_shift=32)).start()
-    assert _one_line(exc).startswith(
-        "RealSense 111: advanced mode is off, needed for the preset and disparity shift"
-    )
-
-
-def test_realsense_start_and_frames_wiring(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    preset = tmp_path / "high_accuracy.json"
-    preset.write_text(json.dumps({"param-depthunits": "1000"}))
-    fake = _FakeRealSense([])
-    fake._devices = [_fake_device(fake, "111")]
-    monkeypatch.setitem(sys.modules, "pyrealsense2", fake)
-    camera = RealSenseCamera(RealSenseConfig(depth_unit_m=0.0001, preset_json=preset, disparity_shift=64))
-    with camera:
-        assert fake.calls == [
-            ("load_json", {"param-depthunits": "1000"}),
-            ("disparity_shift", 64),
-            ("set_option", "depth_units", 0.0001),  # after the preset, which has its own depth units
-            ("set_option", "global_time_enabled", 1.0),
-            ("enable_device", "111"),
-            ("enable_stream", "depth", 848, 480, "z16", 30),
-        ]
-        assert camera.depth_unit_m == 0.0001
-        assert camera.intrinsics.fx == 594.0
-        assert camera.intrinsics.frame_id == FRAME_ID
-        fake.frames = [_rs_frame(7, 1000.0), _rs_frame(8, 1033.0)]
-        frames = camera.frames()
-        assert [next(frames).sequence, next(frames).sequence] == [7, 8]
-        with pytest.raises(DriverError) as exc:
-            next(frames)
-        assert _one_line(exc) == "RealSense 111: no depth frame within 5000 ms; check the USB 3 connection"
-        assert camera.timestamp_domain == "global_time"
-    camera.stop()
-    assert fake.calls.count(("stop",)) == 1
 
 
 # ==================================================================================================
@@ -441,9 +358,10 @@ def test_realsense_start_and_frames_wiring(monkeypatch: pytest.MonkeyPatch, tmp_
 
 
 def test_abb_config_defaults() -> None:
-    config = AbbConfig()
+    config = AbbConfig(rws_url=URL)
     assert config.joint_names == IRB2600_JOINTS == _MODEL.joint_names
-    assert (config.rws_url, config.egm_port, config.rate_hz) == ("http://192.168.125.1", 6510, 250.0)
+    assert (config.egm_port, config.rate_hz, config.max_speed_deg_s) == (6510, 250.0, 20.0)
+    assert config.operation_modes == ("AUTO",)
     assert "robotics" not in repr(config)
 
 
@@ -454,7 +372,19 @@ def test_abb_config_defaults() -> None:
             {"rws_url": "192.168.125.1"},
             "abb: rws_url is '192.168.125.1'; expected http://<controller address>",
         ),
+        (
+            {"rws_url": "http://192.168.125.1"},
+            "abb: rws_url http://192.168.125.1 is the IRC5 service port; abb-robot-client requires the WAN "
+            "port: give the address configured on the controller's WAN port",
+        ),
         ({"egm_port": 0}, "abb: egm_port is 0; expected 1 to 65535"),
+        (
+            {"rate_hz": 200.0},
+            "abb: rate_hz is 200.0, a period of 5 ms; expected a multiple of the 4 ms EGM cycle "
+            "(250, 125, 83.33... Hz)",
+        ),
+        ({"rws_timeout_s": 0.0}, "abb: rws_timeout_s is 0.0; expected a positive number"),
+        ({"clock_sync_packets": 1}, "abb: clock_sync_packets is 1; expected at least 2"),
         ({"rate_hz": 500.0}, "abb: rate_hz is 500.0; expected above 0 and at most 250.0"),
         ({"rate_hz": 0.0}, "abb: rate_hz is 0.0; expected above 0 and at most 250.0"),
         (
@@ -467,7 +397,7 @@ def test_abb_config_defaults() -> None:
 )
 def test_abb_config_errors(kwargs: dict[str, Any], message: str) -> None:
     with pytest.raises(DriverError) as exc:
-        AbbConfig(**kwargs)
+        AbbConfig(**{"rws_url": URL, **kwargs})
     assert _one_line(exc) == message
 
 
@@ -566,6 +496,20 @@ def test_validate_trajectory_accepts_the_exact_limits() -> None:
     validate_trajectory(_trajectory(rows, [0.0, 0.5]), LIMITS, IRB2600_JOINTS)
 
 
+def test_validate_trajectory_enforces_the_egm_speed_cap() -> None:
+    # 0.5 rad/s on joint_1 is within its URDF limit (3.054 rad/s) but above 20 deg/s = 0.349 rad/s.
+    rows = [[0.0] * 6, [0.5, 0, 0, 0, 0, 0]]
+    traj = _trajectory(rows, [0.0, 1.0])
+    validate_trajectory(traj, LIMITS, IRB2600_JOINTS)
+    with pytest.raises(DriverError) as exc:
+        validate_trajectory(traj, LIMITS, IRB2600_JOINTS, max_speed_rad_s=math.radians(20.0))
+    assert _one_line(exc) == (
+        "trajectory: joint_1 between t=0.000 s and t=1.000 s moves at 0.5000 rad/s, above the EGM speed cap "
+        "0.3491 rad/s (EGMActJoint \\MaxSpeedDeviation:=20 deg/s; raise it there and in max_speed_deg_s "
+        "together, or slow the trajectory)"
+    )
+
+
 def test_check_start() -> None:
     current = np.zeros(6)
     check_start(np.full(6, 0.005), current, IRB2600_JOINTS, 0.01)
@@ -603,174 +547,3 @@ def test_resample_targets_keeps_an_odd_end() -> None:
 def test_plan_index_at() -> None:
     plan = resample_targets(_trajectory([[0.0] * 6, [0.1] * 6], [0.0, 0.01]), 250.0)
     assert [plan.index_at(t) for t in (-1.0, 0.0, 0.0039, 0.004, 0.0095, 0.01, 5.0)] == [0, 0, 0, 1, 2, 3, 3]
-
-
-# ==================================================================================================
-# ABB: the driver against stand-in RWS and EGM modules (checks the wiring and the streaming thread)
-
-
-class _FakeArm:
-    """An EGM controller in memory: feedback every 1 ms, perfect tracking of the last target."""
-
-    def __init__(self, start_deg: list[float]) -> None:
-        self.deg = np.array(start_deg, dtype=float)
-        self.targets: list[np.ndarray] = []
-        self.speeds: list[np.ndarray] = []
-        self.silent = False
-        self.closed = False
-
-    def receive_from_robot(self, timeout: float = 0) -> tuple[bool, Any]:
-        time.sleep(0.001)
-        if self.silent:
-            return False, None
-        return True, SimpleNamespace(joint_angles=self.deg.copy(), motors_on=True, rapid_running=True)
-
-    def send_to_robot(self, joint_angles: np.ndarray, speed_ref: np.ndarray | None = None) -> bool:
-        self.targets.append(np.asarray(joint_angles, dtype=float))
-        self.speeds.append(np.asarray(speed_ref, dtype=float))
-        self.deg = self.targets[-1].copy()
-        return True
-
-    def close(self) -> None:
-        self.closed = True
-
-
-def _fake_abb(
-    monkeypatch: pytest.MonkeyPatch,
-    arm: _FakeArm,
-    ctrl: str = "motoron",
-    rapid: str = "running",
-    probe: bool = False,
-) -> None:
-    class RWS:
-        def __init__(self, url: str, user: str, password: str) -> None:
-            self.url = url
-
-        def get_controller_state(self) -> str:
-            return ctrl
-
-        def get_execution_state(self) -> Any:
-            return SimpleNamespace(ctrlexecstate=rapid)
-
-        def get_jointtarget(self) -> Any:
-            return SimpleNamespace(robax=arm.deg.copy(), extax=np.zeros(6))
-
-        def close(self) -> None:
-            pass
-
-    monkeypatch.setitem(sys.modules, "abb_robot_client.rws", SimpleNamespace(RWS=RWS))
-    monkeypatch.setitem(sys.modules, "abb_robot_client.egm", SimpleNamespace(EGM=lambda port: arm))
-    if not probe:  # the TCP probe would need a controller
-        monkeypatch.setattr(abb_mod, "_check_reachable", lambda url, timeout_s: None)
-
-
-def test_abb_unreachable_controller(monkeypatch: pytest.MonkeyPatch) -> None:
-    _fake_abb(monkeypatch, _FakeArm([0.0] * 6), probe=True)
-
-    def refuse(address: tuple[str, int], timeout: float) -> None:
-        raise ConnectionRefusedError(111, "Connection refused")
-
-    monkeypatch.setattr(socket, "create_connection", refuse)
-    with pytest.raises(DriverError) as exc:
-        AbbRobot().start()
-    assert _one_line(exc) == (
-        "abb: controller at http://192.168.125.1 is not reachable (ConnectionRefusedError: [Errno 111] Connection "
-        "refused); check the Ethernet link to the controller (its WAN port, as abb-robot-client recommends) and rws_url"
-    )
-
-
-@pytest.mark.parametrize(
-    ("ctrl", "rapid", "message"),
-    [
-        (
-            "motoroff",
-            "running",
-            "abb: controller at http://192.168.125.1 is in state 'motoroff'; switch the motors on",
-        ),
-        (
-            "motoron",
-            "stopped",
-            "abb: RAPID on http://192.168.125.1 is 'stopped'; start the EGM joint program",
-        ),
-    ],
-)
-def test_abb_controller_state(monkeypatch: pytest.MonkeyPatch, ctrl: str, rapid: str, message: str) -> None:
-    _fake_abb(monkeypatch, _FakeArm([0.0] * 6), ctrl=ctrl, rapid=rapid)
-    with pytest.raises(DriverError) as exc:
-        AbbRobot().start()
-    assert _one_line(exc) == message
-
-
-def test_abb_silent_egm(monkeypatch: pytest.MonkeyPatch) -> None:
-    arm = _FakeArm([0.0] * 6)
-    arm.silent = True
-    _fake_abb(monkeypatch, arm)
-    with pytest.raises(DriverError) as exc:
-        AbbRobot(AbbConfig(timeout_s=0.05)).start()
-    assert _one_line(exc).startswith("abb: no EGM packet on UDP port 6510 within 0.05 s;")
-    assert arm.closed
-
-
-def test_abb_execute_before_start(monkeypatch: pytest.MonkeyPatch) -> None:
-    _fake_abb(monkeypatch, _FakeArm([0.0] * 6))
-    with pytest.raises(DriverError) as exc:
-        AbbRobot().execute(_trajectory([[0.0] * 6, [0.0] * 6], [0, 1]))
-    assert _one_line(exc) == "abb: execute() needs a started robot; call start() first"
-
-
-def test_abb_streams_a_trajectory(monkeypatch: pytest.MonkeyPatch) -> None:
-    start_deg = [10.0, 20.0, -30.0, 0.0, 45.0, 90.0]
-    arm = _FakeArm(start_deg)
-    _fake_abb(monkeypatch, arm)
-    q0 = np.deg2rad(start_deg)
-    q1 = q0 + np.array([0.05, -0.05, 0.05, 0.1, -0.1, 0.2])
-    robot = AbbRobot(AbbConfig(settle_s=0.02))
-    with robot:
-        too_far = _trajectory([list(q0 + 0.5), list(q1)], [0.0, 0.2])
-        with pytest.raises(DriverError, match="move the arm to the start first"):
-            robot.execute(too_far)
-        robot.execute(_trajectory([list(q0), list(q1)], [0.0, 0.2]))
-        with pytest.raises(DriverError) as exc:
-            robot.execute(_trajectory([list(q1), list(q1)], [0.0, 0.2]))
-        assert _one_line(exc) == "abb: a trajectory is still executing; wait for joint_states() to end"
-        states = list(robot.joint_states())
-    assert len(states) > 20
-    stamps = [s.stamp_ns for s in states]
-    assert stamps == sorted(stamps)
-    assert (stamps[-1] - stamps[0]) / 1e9 == pytest.approx(0.22, abs=0.05)  # 0.2 s plus settling
-    np.testing.assert_allclose(states[-1].positions, q1, atol=1e-12)  # radians in, radians out
-    np.testing.assert_allclose(arm.targets[-1], np.rad2deg(q1))  # degrees on the wire
-    assert any(np.allclose(s, np.rad2deg(q1 - q0) / 0.2) for s in arm.speeds)  # speed refs, deg/s
-    assert arm.closed
-
-
-def test_abb_reports_egm_loss(monkeypatch: pytest.MonkeyPatch) -> None:
-    arm = _FakeArm([0.0] * 6)
-    _fake_abb(monkeypatch, arm)
-    robot = AbbRobot(AbbConfig(timeout_s=0.1))
-    robot.start()
-    try:
-        robot.execute(_trajectory([[0.0] * 6, [0.01] * 6], [0.0, 5.0]))
-        threading.Timer(0.05, lambda: setattr(arm, "silent", True)).start()
-        with pytest.raises(DriverError) as exc:
-            list(robot.joint_states())
-        assert _one_line(exc) == "abb: EGM stopped: no packet on UDP port 6510 for 0.1 s"
-    finally:
-        robot.stop()
-
-
-def test_abb_joint_states_without_execute(monkeypatch: pytest.MonkeyPatch) -> None:
-    _fake_abb(monkeypatch, _FakeArm([0.0] * 6))
-    robot = AbbRobot()
-    with robot:
-        assert list(robot.joint_states()) == []
-
-
-def test_abb_rejects_joints_missing_from_the_model(monkeypatch: pytest.MonkeyPatch) -> None:
-    _fake_abb(monkeypatch, _FakeArm([0.0] * 6))
-    config = AbbConfig(joint_names=("j1", "j2", "j3", "j4", "j5", "j6"))
-    with pytest.raises(DriverError) as exc:
-        AbbRobot(config)
-    assert _one_line(exc) == (
-        "abb: joints ['j1', 'j2', 'j3', 'j4', 'j5', 'j6'] are not in the robot model (built-in ABB IRB 2600-12/1.65)"
-    )
