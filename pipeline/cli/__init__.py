@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import logging
+import sys
 
 import click
 
 from cellscan.pipeline.cli.capture import capture_command
-from cellscan.pipeline.cli.demo import demo
-from cellscan.pipeline.cli.ingest import ingest
-from cellscan.pipeline.cli.inspect import inspect
+from cellscan.pipeline.cli.demo import demo_command
+from cellscan.pipeline.cli.ingest import ingest_command
+from cellscan.pipeline.cli.inspect import inspect_command
 from cellscan.pipeline.cli.merge import merge_command
 from cellscan.pipeline.cli.report import report_command
 from cellscan.pipeline.cli.run import run_command
@@ -41,15 +42,28 @@ def cli(verbose: int, quiet: bool) -> None:
     logging.getLogger("cellscan").setLevel(level)
 
 
-cli.add_command(inspect)
-cli.add_command(ingest)
-cli.add_command(demo)
+cli.add_command(inspect_command)
+cli.add_command(ingest_command)
+cli.add_command(demo_command)
 cli.add_command(capture_command)
 cli.add_command(merge_command)
 cli.add_command(report_command)
 cli.add_command(run_command)
 
 
+INTERRUPTED = 128 + 2
+"""Exit status after Ctrl-C (SIGINT), as shells report a process that SIGINT ended."""
+
+
 def main() -> None:
-    """Console-script entry point."""
-    cli()
+    """Console-script entry point: click's errors as usual, Ctrl-C as exit status 130."""
+    try:
+        cli.main(standalone_mode=False)
+    except click.exceptions.Abort:
+        click.echo("interrupted", err=True)
+        sys.exit(INTERRUPTED)
+    except click.ClickException as exc:
+        exc.show()
+        sys.exit(exc.exit_code)
+    except click.exceptions.Exit as exc:
+        sys.exit(exc.exit_code)

@@ -7,19 +7,16 @@ from typing import Any
 
 import click
 
-from cellscan.pipeline.cli.ingest import report as report_ingest
-from cellscan.pipeline.cli.ingest import settings_from
+from cellscan.pipeline.cli.ingest import print_ingest, settings_from
+from cellscan.pipeline.cli.merge import print_merge
 from cellscan.pipeline.cli.options import (
     config_option,
-    echo,
     force_option,
     library_errors,
     recording_argument,
     workspace_option,
 )
-from cellscan.pipeline.cli.report import reference_option, report_settings, show, with_report_options
-from cellscan.pipeline.config import load_config
-from cellscan.pipeline.runner import StageRun, run_pipeline
+from cellscan.pipeline.cli.report import print_report, reference_option, report_settings, with_report_options
 
 
 @click.command("run")
@@ -41,22 +38,17 @@ def run_command(
     Example:
       cellscan run scan_a -o ws --reference part_a.stl --part-pose 1.1,0,0,0,0,0
     """
+    from cellscan.pipeline.config import load_config
+    from cellscan.pipeline.runner import run_pipeline
+
     if reference is None:
         raise click.UsageError("--reference is required")
-
-    def done(run: StageRun) -> None:
-        if run.stage == "ingest":
-            report_ingest(run, ws)
-        elif run.stage == "report":
-            show(run, ws)
-        else:
-            echo(f"{run.stage}: {'up to date, skipped' if run.skipped else 'done'} -> {ws / run.stage}")
-
+    printers = {"ingest": print_ingest, "merge": print_merge, "report": print_report}
     run_pipeline(
         ws,
         "report",
         {"ingest": settings_from(load_config(config)), "report": report_settings(config, opts)},
         {"recording": recording, "reference": reference},
         force=force,
-        done=done,
+        done=lambda run: printers[run.stage](run, ws),
     )
