@@ -640,8 +640,8 @@ def test_cli_merge_runs_skips_and_needs_ingest(tmp_path: Path) -> None:
     bad = CliRunner().invoke(cli, ["merge", "-o", str(ws), "--bbox", "1,2,3"])
     assert bad.exit_code == 2 and "'--bbox': '1,2,3': expected xmin,ymin,zmin,xmax,ymax,zmax" in bad.output
     bad = CliRunner().invoke(cli, ["merge", "-o", str(ws), "--ray-radius", "-0.001"])
-    assert bad.exit_code == 1
-    assert bad.output.strip() == "Error: merge setting ray_radius_m is -0.001; expected a positive value"
+    assert bad.exit_code == 2
+    assert "Invalid value for '--ray-radius': '-0.001': expected a number above 0 m" in bad.output
 
 
 @pytest.mark.parametrize(
