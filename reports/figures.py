@@ -127,34 +127,91 @@ def histogram_svg(values: np.ndarray, tolerance: float, label: str, bins: int = 
     )
 
 
+def _round_top(value: float) -> float:
+    """The smallest 1, 2 or 5 times a power of ten at or above ``value``: an axis end that reads well."""
+    exponent = math.floor(math.log10(value))
+    for step in (1.0, 2.0, 5.0, 10.0):
+        if step * 10.0**exponent >= value * (1 - 1e-12):
+            return step * 10.0**exponent
+    return 10.0 ** (exponent + 1)
+
+
 def scatter_svg(x: np.ndarray, y: np.ndarray, xlabel: str, ylabel: str, title: str) -> str:
-    """A linear scatter plot with the y = x line (for predicted against actual)."""
+    """A linear scatter plot of predicted (x) against actual (y), each axis scaled to its own data.
+
+    The y = x line is drawn where it falls inside the frame: the two axes differ when the predicted
+    uncertainty and the actual error are of different sizes, and a shared scale would squash one.
+    """
     w, h, m = 460, 300, 50
     finite = np.isfinite(x) & np.isfinite(y)
     x, y = x[finite], y[finite]
     if not len(x):
         return "<p>No predicted uncertainty: this merge method does not estimate one.</p>"
-    top = float(max(np.percentile(x, 99.5), np.percentile(y, 99.5), 1e-6))
+    x_top = _round_top(float(max(np.percentile(x, 99.5), 1e-6)))
+    y_top = _round_top(float(max(np.percentile(y, 99.5), 1e-6)))
 
     def sx(v: float) -> float:
-        return m + (w - 2 * m) * min(v, top) / top
+        return m + (w - 2 * m) * min(v, x_top) / x_top
 
     def sy(v: float) -> float:
-        return h - m - (h - 2 * m) * min(v, top) / top
+        return h - m - (h - 2 * m) * min(v, y_top) / y_top
 
     dots = "".join(
         f'<circle cx="{sx(a):.1f}" cy="{sy(b):.1f}" r="1.5" fill="#3b6ea5" opacity="0.5"/>'
         for a, b in zip(x, y, strict=True)
     )
+    end = min(x_top, y_top)
+    ticks = "".join(
+        f'<text x="{sx(t):.1f}" y="{h - m + 14}" text-anchor="middle">{t:g}</text>'
+        for t in np.linspace(0, x_top, 5)
+    ) + "".join(
+        f'<text x="{m - 4}" y="{sy(t) + 4:.1f}" text-anchor="end">{t:g}</text>'
+        for t in np.linspace(0, y_top, 5)
+    )
     return (
         f'<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" font-family="sans-serif" font-size="11">'
         f'<text x="{w / 2}" y="16" text-anchor="middle" font-size="13">{title}</text>'
         f'<rect x="{m}" y="{m}" width="{w - 2 * m}" height="{h - 2 * m}" fill="none" stroke="#444"/>{dots}'
-        f'<line x1="{sx(0)}" y1="{sy(0)}" x2="{sx(top)}" y2="{sy(top)}" stroke="#c33" stroke-dasharray="5,4"/>'
-        f'<text x="{m}" y="{h - m + 14}">0</text><text x="{w - m}" y="{h - m + 14}" text-anchor="end">{top:.3f}</text>'
+        f'<line x1="{sx(0)}" y1="{sy(0)}" x2="{sx(end):.1f}" y2="{sy(end):.1f}" stroke="#c33" stroke-dasharray="5,4"/>'
+        f"{ticks}"
         f'<text x="{w / 2}" y="{h - 10}" text-anchor="middle">{xlabel}</text>'
-        f'<text x="14" y="{h / 2}" transform="rotate(-90 14 {h / 2})" text-anchor="middle">{ylabel}</text>'
+        f'<text x="12" y="{h / 2}" transform="rotate(-90 12 {h / 2})" text-anchor="middle">{ylabel}</text>'
         f'<text x="{w - m}" y="{m - 6}" text-anchor="end" fill="#c33">dashed: actual = predicted</text></svg>'
+    )
+
+
+def section_svg(nominal: np.ndarray, measured: np.ndarray, deviation: np.ndarray, limit: float) -> str:
+    """A cross-section: nominal segments (K, 2, 2) in black, measured points (M, 2) coloured by deviation.
+
+    Coordinates and deviations in mm; equal scales on both axes, with a round scale bar.
+    """
+    w, h, m = 900, 380, 24
+    everything = np.concatenate([nominal.reshape(-1, 2), measured.reshape(-1, 2)])
+    if not len(everything):
+        return "<p>The plane misses the reference and the cloud.</p>"
+    lo, hi = everything.min(axis=0), everything.max(axis=0)
+    size = max(float((hi - lo)[0]) / (w - 2 * m), float((hi - lo)[1]) / (h - 2 * m), 1e-9)
+
+    def px(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return m + (p[..., 0] - lo[0]) / size, h - m - (p[..., 1] - lo[1]) / size
+
+    (ax, ay), (bx, by) = px(nominal[:, 0]), px(nominal[:, 1])
+    lines = "".join(
+        f'<line x1="{a:.1f}" y1="{b:.1f}" x2="{c:.1f}" y2="{d:.1f}" stroke="#111" stroke-width="1.2"/>'
+        for a, b, c, d in zip(ax, ay, bx, by, strict=True)
+    )
+    mx, my = px(measured)
+    rgb = colours(deviation / 1e3, limit / 1e3) if len(deviation) else np.zeros((0, 3))
+    dots = "".join(
+        f'<circle cx="{a:.1f}" cy="{b:.1f}" r="1.6" fill="{_rgb(c)}" stroke="#555" stroke-width="0.3"/>'
+        for a, b, c in zip(mx, my, rgb, strict=True)
+    )
+    bar = 10.0 ** math.floor(math.log10(max(float(np.max(hi - lo)), 1e-6) / 2))
+    return (
+        f'<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h + 20}" font-family="sans-serif" font-size="11">'
+        f'<rect width="{w}" height="{h}" fill="#f4f4f4"/>{lines}{dots}'
+        f'<line x1="{m}" y1="{h + 8}" x2="{m + bar / size:.1f}" y2="{h + 8}" stroke="#222" stroke-width="3"/>'
+        f'<text x="{m + bar / size + 6:.1f}" y="{h + 12}">{bar:g} mm (the plane\'s right and up; up is the base z)</text></svg>'
     )
 
 

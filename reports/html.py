@@ -1,10 +1,12 @@
 """The HTML report: one self-contained file (no network, no external scripts) that opens offline.
 
-It holds the headline (pass/fail against the tolerance, mean and max error), a deviation colour map
-that can be turned and zoomed (WebGL, subsampled), three static views, a histogram with the tolerance
-band, the statistics, the worst regions, the predicted uncertainty against the actual error, and the
-inputs (recording, calibration, cell settings, stage timings, versions). Every colour map has a legend
-with its unit.
+It holds the headline (pass/fail against the tolerance, mean and max error, coverage), a deviation
+colour map that can be turned and zoomed (WebGL, subsampled) with the background in grey, the unseen
+surface and labels at the worst points and check points, three static views, a histogram with the
+tolerance band, the statistics, the worst regions, the check points, cross-sections against the
+nominal profile, the predicted uncertainty against the actual error, and the inputs (recording,
+calibration and part pose in mm and degrees, settings as tables, stage timings, versions). Every
+colour map has a legend with its unit.
 """
 
 from __future__ import annotations
@@ -13,16 +15,82 @@ import base64
 import html
 import json
 import math
+from dataclasses import dataclass, field
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
-from cellscan.reports.figures import colour_bar_svg, histogram_svg, scatter_svg, views_svg
+from cellscan.reports.figures import (
+    colour_bar_svg,
+    histogram_svg,
+    scatter_svg,
+    section_svg,
+    views_svg,
+)
 
 VIEW_POINTS = 60_000  # points in the 3D view: enough to read the part, small enough to load fast
+BACKGROUND_POINTS = 15_000  # background points in the 3D view: context, not detail
+UNSEEN_POINTS = 15_000  # uncovered surface samples in the 3D view
 WORST_CELL_M = 0.010  # worst regions are 10 mm cells
+MISSED_RGB = (255, 170, 0)  # visible surface without a measured point
+HIDDEN_RGB = (90, 70, 150)  # surface no recorded pose could see
+
+
+@dataclass(frozen=True)
+class SectionView:
+    """A cross-section in plane coordinates (m): nominal segments (K, 2, 2), measured points (M, 2)."""
+
+    label: str
+    nominal: np.ndarray
+    measured: np.ndarray
+    deviation: np.ndarray
+
+
+@dataclass(frozen=True)
+class ReportView:
+    """The per-point data the page shows (base frame, metres).
+
+    Attributes:
+        points: (N, 3) the cloud.
+        deviation: (N,) deviation from the reference.
+        kept: (N,) the part's points within the comparison distance.
+        background: (N,) support and outside-the-box points.
+        rgb: (N, 3) colours of the deviation map.
+        uncertainty: (N,) predicted uncertainty (NaN: none).
+        bound95: (N,) predicted 95 % bound (NaN: none).
+        samples: (M, 3) reference surface samples.
+        covered: (M,) a measured point lies near the sample.
+        visible: (M,) a recorded pose could see the sample (None: unknown).
+        check_points: Readings at the user's check points.
+        sections: Cross-sections.
+    """
+
+    points: np.ndarray
+    deviation: np.ndarray
+    kept: np.ndarray
+    background: np.ndarray
+    rgb: np.ndarray
+    uncertainty: np.ndarray
+    bound95: np.ndarray
+    samples: np.ndarray
+    covered: np.ndarray
+    visible: np.ndarray | None = None
+    check_points: list[dict[str, Any]] = field(default_factory=list)
+    sections: list[SectionView] = field(default_factory=list)
+
+
+def transform_text(matrix: np.ndarray) -> str:
+    """A rigid transform as ``x, y, z`` in mm and roll, pitch, yaw in degrees (fixed axes x-y-z)."""
+    m = np.asarray(matrix, dtype=np.float64).reshape(4, 4)
+    x, y, z = m[:3, 3] * 1e3
+    roll, pitch, yaw = Rotation.from_matrix(m[:3, :3]).as_euler("xyz", degrees=True)
+    return (
+        f"x {x:+.2f} mm, y {y:+.2f} mm, z {z:+.2f} mm; "
+        f"roll {roll + 0.0:+.3f}°, pitch {pitch + 0.0:+.3f}°, yaw {yaw + 0.0:+.3f}°"
+    )
 
 
 def _versions() -> dict[str, str]:
@@ -55,13 +123,17 @@ def worst_regions(
     worst = np.zeros(len(keys))
     np.maximum.at(worst, inverse, magnitude)
     total = np.bincount(inverse, weights=magnitude, minlength=len(keys))
-    order = np.argsort(-(counts * worst))[:top]
+    order = np.argsort(-(counts * worst), kind="stable")[:top]
     rows = []
     for i in order:
-        centre = points[bad][inverse == i].mean(axis=0)
+        members = inverse == i
+        centre = points[bad][members].mean(axis=0)
+        peak = int(np.argmax(magnitude[members]))
         rows.append(
             {
                 "centre_mm": [round(float(c) * 1e3, 1) for c in centre],
+                "worst_point_m": points[bad][members][peak].tolist(),
+                "worst_mm": round(float(deviation[bad][members][peak]) * 1e3, 3),
                 "points": int(counts[i]),
                 "max_mm": round(float(worst[i]) * 1e3, 3),
                 "mean_mm": round(float(total[i] / counts[i]) * 1e3, 3),
@@ -70,22 +142,47 @@ def worst_regions(
     return rows
 
 
-def _view_data(points: np.ndarray, rgb: np.ndarray) -> dict[str, Any]:
-    pick = _subsample(len(points), VIEW_POINTS)
-    p = points[pick]
-    centre = (p.max(axis=0) + p.min(axis=0)) / 2
-    scale = float(np.max(p.max(axis=0) - p.min(axis=0))) or 1.0
+def _view_data(view: ReportView, labels: list[tuple[str, np.ndarray]]) -> dict[str, Any]:
+    """The 3D view's points (part, background, unseen surface) in unit coordinates, and its labels."""
+    part = _subsample(int(view.kept.sum()), VIEW_POINTS)
+    back = _subsample(int(view.background.sum()), BACKGROUND_POINTS, seed=3)
+    unseen = ~view.covered
+    unseen_rgb = np.where(
+        (view.visible if view.visible is not None else np.ones(len(unseen), bool))[unseen][:, None],
+        np.array(MISSED_RGB, np.uint8),
+        np.array(HIDDEN_RGB, np.uint8),
+    )
+    gap = _subsample(int(unseen.sum()), UNSEEN_POINTS, seed=4)
+    p = np.concatenate(
+        [view.points[view.kept][part], view.points[view.background][back], view.samples[unseen][gap]]
+    )
+    rgb = np.concatenate(
+        [view.rgb[view.kept][part], view.rgb[view.background][back], unseen_rgb[gap]]
+    ).astype(np.uint8)
+    framed = view.points[view.kept]  # the view is framed on the part
+    centre = (framed.max(axis=0) + framed.min(axis=0)) / 2
+    scale = float(np.max(framed.max(axis=0) - framed.min(axis=0))) or 1.0
     unit = ((p - centre) / scale).astype("<f4")
     return {
         "positions": base64.b64encode(unit.tobytes()).decode(),
-        "colours": base64.b64encode(np.ascontiguousarray(rgb[pick], dtype=np.uint8).tobytes()).decode(),
-        "count": len(pick),
+        "colours": base64.b64encode(np.ascontiguousarray(rgb).tobytes()).decode(),
+        "count": len(p),
         "size_mm": scale * 1e3,
+        "labels": [
+            {"text": text, "at": ((position - centre) / scale).round(6).tolist()} for text, position in labels
+        ],
     }
 
 
-def _table(rows: list[tuple[str, str]]) -> str:
-    body = "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in rows)
+def _cell(value: Any) -> str:
+    """A table cell: nested settings become a table, lists of numbers stay on one line."""
+    if isinstance(value, dict):
+        return _table([(str(k), v) for k, v in value.items()])
+    return html.escape(value if isinstance(value, str) else json.dumps(value))
+
+
+def _table(rows: list[tuple[str, Any]]) -> str:
+    body = "".join(f"<tr><th>{html.escape(k)}</th><td>{_cell(v)}</td></tr>" for k, v in rows)
     return f"<table>{body}</table>"
 
 
@@ -103,9 +200,21 @@ def _stats_rows(s: dict[str, Any]) -> list[tuple[str, str]]:
         ("p99 |deviation|", "p99_mm", "{:.3f} mm"),
         ("max |deviation|", "max_mm", "{:.3f} mm"),
         ("within tolerance", "within_tolerance", "{:.2%}"),
-        ("coverage of the reference", "coverage", "{:.1%}"),
+        ("coverage of the surface the poses could see", "coverage_visible", "{:.1%}"),
+        ("share of the surface the poses could see", "visible_surface", "{:.1%}"),
+        ("coverage of the whole reference surface", "coverage", "{:.1%}"),
     ]
-    return [(label, fmt.format(s[key])) for label, key, fmt in names if key in s]
+    rows = [(label, fmt.format(s[key])) for label, key, fmt in names if s.get(key) is not None]
+    if "background" in s:
+        b = s["background"]
+        rows.insert(
+            2,
+            (
+                "background set apart (grey)",
+                f"{b['removed']:d}: {b['support']:d} on the support plane, {b['outside_box']:d} outside the box",
+            ),
+        )
+    return rows
 
 
 CSS = """
@@ -118,6 +227,11 @@ section.wide{grid-column:1/-1}h2{font-size:17px;margin:0 0 8px}
 table{border-collapse:collapse;font-size:14px}th,td{padding:3px 10px;border-bottom:1px solid #eee;text-align:left}
 th{font-weight:600;color:#555}canvas{width:100%;height:440px;background:#20242a;border-radius:4px;cursor:grab}
 .note{font-size:13px;color:#666}code{font-size:12px}
+.viewwrap{position:relative}#labels{position:absolute;inset:0;pointer-events:none;overflow:hidden}
+.label{position:absolute;transform:translate(6px,-50%);font-size:11px;color:#fff;background:rgba(0,0,0,.65);
+padding:1px 4px;border-radius:3px;white-space:nowrap}.label::before{content:"";position:absolute;left:-6px;top:50%;
+width:5px;height:5px;margin-top:-3px;border-radius:50%;background:#ffd400}
+.swatch{display:inline-block;width:10px;height:10px;border:1px solid #888;margin:0 4px 0 10px}
 """
 
 VIEWER_JS = """
@@ -158,7 +272,15 @@ function draw(){ const dpr = window.devicePixelRatio || 1;
   gl.uniformMatrix4fv(gl.getUniformLocation(prog, 'm'), false, matrix());
   gl.uniform1f(gl.getUniformLocation(prog, 's'), 2.0 * dpr);
   gl.drawArrays(gl.POINTS, 0, data.count);
+  place(matrix());
   document.body.dataset.rendered = 'yes'; }
+const labels = data.labels.map(l => { const d = document.createElement('div'); d.className = 'label';
+  d.textContent = l.text; document.getElementById('labels').appendChild(d); return d; });
+function place(m){ const w = canvas.clientWidth, h = canvas.clientHeight;
+  data.labels.forEach((l, k) => { const c = [0, 0, 0, 0];
+    for (let j = 0; j < 4; j++) c[j] = m[j] * l.at[0] + m[4 + j] * l.at[1] + m[8 + j] * l.at[2] + m[12 + j];
+    const el = labels[k]; if (c[3] <= 0) { el.style.display = 'none'; return; }
+    el.style.display = ''; el.style.left = ((c[0] / c[3] + 1) / 2 * w) + 'px'; el.style.top = ((1 - c[1] / c[3]) / 2 * h) + 'px'; }); }
 let drag = null;
 canvas.addEventListener('mousedown', e => { drag = [e.clientX, e.clientY]; });
 window.addEventListener('mouseup', () => { drag = null; });
@@ -172,24 +294,62 @@ document.getElementById('view-status').textContent = data.count + ' points shown
 """
 
 
-def render_report(
-    path: Path,
-    summary: dict[str, Any],
-    points: np.ndarray,
-    deviation: np.ndarray,
-    kept: np.ndarray,
-    rgb: np.ndarray,
-    uncertainty: np.ndarray,
-    bound95: np.ndarray,
-    inputs: dict[str, Any],
-) -> None:
+def _labels(worst: list[dict[str, Any]], checks: list[dict[str, Any]]) -> list[tuple[str, np.ndarray]]:
+    out = [(f"#{i + 1} {w['worst_mm']:+.2f} mm", np.asarray(w["worst_point_m"])) for i, w in enumerate(worst)]
+    for c in checks:
+        value = "no data" if c["deviation_mm"] is None else f"{c['deviation_mm']:+.3f} mm"
+        out.append((f"{c['name']} {value}", np.asarray(c["position_m"])))
+    return out
+
+
+def _check_rows(checks: list[dict[str, Any]], tol_mm: float) -> str:
+    if not checks:
+        return ""
+    rows = []
+    for c in checks:
+        d = c["deviation_mm"]
+        verdict = "no data" if d is None else "within" if abs(d) <= tol_mm else "OUT"
+        value = "—" if d is None else f"{d:+.3f}"
+        xyz = ", ".join(f"{v * 1e3:.1f}" for v in c["position_m"])
+        rows.append(
+            f"<tr><td>{html.escape(c['name'])}</td><td>{xyz}</td><td>{value}</td><td>{c['points']}</td><td>{verdict}</td></tr>"
+        )
+    return (
+        "<section><h2>Check points</h2><table><tr><th>name</th><th>position (mm, robot base)</th>"
+        "<th>deviation (mm)</th><th>points</th><th>±tolerance</th></tr>" + "".join(rows) + "</table>"
+        "<p class=note>The median deviation of the measured points within 2 mm of each point.</p></section>"
+    )
+
+
+def _section_html(view: ReportView, summary: dict[str, Any], limit_mm: float) -> str:
+    parts = []
+    for s, stats in zip(view.sections, summary.get("sections", []), strict=True):
+        figure = section_svg(s.nominal * 1e3, s.measured * 1e3, s.deviation * 1e3, limit_mm)
+        if stats["points"]:
+            line = (
+                f"{stats['points']} measured points within 1 mm of the plane: max |deviation| "
+                f"{stats['max_mm']:.3f} mm, mean {stats['mean_abs_mm']:.3f} mm, {stats['within_tolerance']:.1%} within tolerance."
+            )
+        else:
+            line = "No measured point within 1 mm of the plane."
+        parts.append(
+            f"<section class=wide><h2>Section {html.escape(s.label)}</h2>{figure}<p class=note>{line} "
+            "Black: the nominal profile; dots: the measured points coloured by deviation.</p></section>"
+        )
+    return "".join(parts)
+
+
+def render_report(path: Path, summary: dict[str, Any], view: ReportView, inputs: dict[str, Any]) -> None:
     """Write the self-contained HTML report."""
+    kept = view.kept
     tol_mm = summary["tolerance_mm"]
     limit_mm = 2 * tol_mm
     verdict = "PASS" if summary["pass"] else "FAIL"
+    deviation, points, rgb = view.deviation, view.points, view.rgb
+    uncertainty, bound95 = view.uncertainty, view.bound95
     dev_mm = deviation[kept] * 1e3
-    view = _view_data(points[kept], rgb[kept])
     worst = worst_regions(points[kept], deviation[kept], tol_mm / 1e3)
+    data = _view_data(view, _labels(worst, view.check_points))
     honest = np.isfinite(bound95[kept])
     within_bound = (
         float(np.mean(np.abs(deviation[kept][honest]) <= bound95[kept][honest])) if honest.any() else math.nan
@@ -204,10 +364,10 @@ def render_report(
     )
     worst_rows = (
         "".join(
-            f"<tr><td>{i + 1}</td><td>{w['centre_mm']}</td><td>{w['points']}</td><td>{w['max_mm']:.3f}</td><td>{w['mean_mm']:.3f}</td></tr>"
+            f"<tr><td>{i + 1}</td><td>{w['centre_mm']}</td><td>{w['worst_mm']:+.3f}</td><td>{w['points']}</td><td>{w['max_mm']:.3f}</td><td>{w['mean_mm']:.3f}</td></tr>"
             for i, w in enumerate(worst)
         )
-        or "<tr><td colspan=5>no point is out of tolerance</td></tr>"
+        or "<tr><td colspan=6>no point is out of tolerance</td></tr>"
     )
     best_fit = summary.get("best_fit")
     fit_html = ""
@@ -221,28 +381,42 @@ def render_report(
             + "</pre></section>"
         )
     legend = colour_bar_svg(-limit_mm, limit_mm, "deviation (mm); grey: no data")
+    keys = (
+        "<p class=note><span class=swatch style='background:#b0b0b0'></span>background (support, outside the box)"
+        f"<span class=swatch style='background:rgb{MISSED_RGB}'></span>visible surface not measured"
+        f"<span class=swatch style='background:rgb{HIDDEN_RGB}'></span>surface no pose could see; labels: "
+        "the worst points (#) and the check points</p>"
+    )
+    cover = summary.get("coverage_visible")
+    cover_text = (
+        f"coverage {cover:.1%} of the visible surface ({summary['coverage']:.1%} of the whole)"
+        if cover is not None
+        else f"coverage {summary['coverage']:.1%} of the surface"
+    )
     body = f"""
 <header class="{verdict.lower()}"><h1>{verdict} — {html.escape(str(summary["reference"]["path"]))}</h1>
 <p>tolerance ±{tol_mm:.3f} mm: {summary["within_tolerance"]:.1%} of {summary["points"]} points within
 (pass needs {summary.get("pass_share", 0.99):.0%}); mean {summary["mean_mm"]:+.3f} mm, max {summary["max_mm"]:.3f} mm,
-p95 {summary["p95_mm"]:.3f} mm; coverage {summary["coverage"]:.1%}</p></header>
+p95 {summary["p95_mm"]:.3f} mm; {cover_text}</p></header>
 <main>
-<section><h2>Deviation, in 3D</h2><canvas id="view"></canvas><p id="view-status" class=note>loading…</p>{legend}</section>
+<section><h2>Deviation, in 3D</h2><div class=viewwrap><canvas id="view"></canvas><div id="labels"></div></div><p id="view-status" class=note>loading…</p>{legend}{keys}</section>
 <section><h2>Statistics</h2>{_table(_stats_rows(summary))}
 <p class=note>Deviation is {"signed (positive outside the reference)" if summary["signed"] else "unsigned"}; {summary["reference"]["kind"]} reference.
-Points farther than {summary["max_distance_mm"]:.1f} mm are no data: counted, not averaged in.</p></section>
+Points farther than {summary["max_distance_mm"]:.1f} mm are no data: counted, not averaged in.
+Background (the support plane under the part, points outside the part's box grown by that distance) is set apart before any statistic.</p></section>
 <section class=wide><h2>Static views</h2>{views_svg(points[kept], rgb[kept])}{legend}</section>
 <section><h2>Histogram</h2>{histogram_svg(dev_mm, tol_mm, "deviation (mm)")}
 <p class=note>Shaded: the tolerance band ±{tol_mm:.3f} mm.</p></section>
-<section><h2>Worst regions</h2><table><tr><th>#</th><th>centre (mm, robot base)</th><th>points out of tolerance</th><th>max (mm)</th><th>mean |dev| (mm)</th></tr>{worst_rows}</table>
+<section><h2>Worst regions</h2><table><tr><th>#</th><th>centre (mm, robot base)</th><th>worst (mm)</th><th>points out of tolerance</th><th>max (mm)</th><th>mean |dev| (mm)</th></tr>{worst_rows}</table>
 <p class=note>Out-of-tolerance points grouped in {WORST_CELL_M * 1e3:.0f} mm cells, ranked by count × max.</p></section>
+{_check_rows(view.check_points, tol_mm)}{_section_html(view, summary, limit_mm)}
 <section><h2>Uncertainty against the actual error</h2>{uncertainty_svg}
 <p class=note>Share of points whose deviation is within their predicted 95 % bound (1.96 σ/√n + ω): {within_bound:.1%}.</p></section>
 {fit_html}
-<section class=wide><h2>Inputs</h2>{_table([(k, json.dumps(v) if not isinstance(v, str) else v) for k, v in inputs.items()])}
+<section class=wide><h2>Inputs</h2>{_table(list(inputs.items()))}
 {_table([(k, v) for k, v in _versions().items()])}</section>
 </main>
-<script type="application/json" id="view-data">{json.dumps(view)}</script>
+<script type="application/json" id="view-data">{json.dumps(data)}</script>
 <script>{VIEWER_JS}</script>
 """
     page = f"<!DOCTYPE html><html lang=en><head><meta charset=utf-8><title>cellscan report — {verdict}</title><style>{CSS}</style></head><body>{body}</body></html>\n"

@@ -9,6 +9,7 @@ from typing import Literal, get_args
 import click
 
 from cellscan.pipeline.cli.options import echo, library_errors, workspace_option
+from cellscan.pipeline.cli.report import coverage_text
 from cellscan.pipeline.demo import run_demo
 from cellscan.recordings.sim.depth_camera import DepthNoiseModel
 from cellscan.recordings.sim.scan import SimScanSpec
@@ -63,6 +64,7 @@ def demo(ws: Path, scene: str, frames: int, resolution: str, noise: Preset, seed
         f"report:    against {scene} ({'PASS' if summary['pass'] else 'FAIL'} "
         f"at ±{summary['tolerance_mm']:.1f} mm): "
         f"mean {summary['mean_mm']:+.3f} mm, p95 {summary['p95_mm']:.3f} mm over {summary['points']} points "
-        f"({summary['no_data']} no data: the table)"
+        f"({summary['background']['removed']} background: the table; {summary['no_data']} no data), "
+        f"{coverage_text(summary)}"
     )
     echo(f"open:      {(ws / 'report' / 'report.html').resolve()}")

@@ -37,12 +37,38 @@ def report_settings(config: Path | None, opts: dict[str, Any]) -> ReportSettings
         pose = transform_from_table(part["base_T_part"], f"{config}: part.base_T_part")
     if opts.get("part_pose"):
         pose = parse_transform(opts["part_pose"], "--part-pose")
+    from cellscan.stages.report.inspection import read_check_points
+
     return ReportSettings(
         base_T_part=pose,
         tolerance_m=opts["tolerance"] / 1e3,
         max_distance_m=opts["max_distance"] / 1e3,
         best_fit=opts["best_fit"],
+        keep_background=opts["keep_background"],
+        crop=_box(opts["crop"], "--crop") if opts.get("crop") else None,
+        check_points=read_check_points(opts["points"]) if opts.get("points") else (),
+        sections=tuple(opts.get("section") or ()),
     )
+
+
+def _box(text: str, where: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 6 or any(lo >= hi for lo, hi in zip(values[:3], values[3:], strict=True)):
+        raise click.BadParameter(
+            f"{text!r}: expected xmin,ymin,zmin,xmax,ymax,zmax (m, min < max)", param_hint=where
+        )
+    return values
+
+
+def coverage_text(summary: dict[str, Any]) -> str:
+    """Coverage of the visible surface (when the poses are known) and of the whole surface."""
+    whole = f"{summary['coverage'] * 100:.1f} % of the whole surface"
+    if summary.get("coverage_visible") is None:
+        return f"coverage {whole}"
+    return f"coverage {summary['coverage_visible'] * 100:.1f} % of the visible surface ({whole})"
 
 
 def show(run: StageRun, ws: Path) -> None:
@@ -55,8 +81,8 @@ def show(run: StageRun, ws: Path) -> None:
         f"report: {verdict} at ±{summary['tolerance_mm']:.3f} mm "
         f"({summary['within_tolerance'] * 100:.1f} % within); "
         f"mean {summary['mean_mm']:+.3f} mm, RMS {summary['rms_mm']:.3f} mm, p95 {summary['p95_mm']:.3f} mm, "
-        f"max {summary['max_mm']:.3f} mm over {summary['points']} points ({summary['no_data']} no data), "
-        f"coverage {summary['coverage'] * 100:.1f} % -> {ws / 'report'}"
+        f"max {summary['max_mm']:.3f} mm over {summary['points']} points ({summary['no_data']} no data, "
+        f"{summary['background']['removed']} background), {coverage_text(summary)} -> {ws / 'report'}"
     )
     if "best_fit" in summary:
         fit = summary["best_fit"]
@@ -76,6 +102,24 @@ report_options = [
         help="Points farther from the reference (mm) are no data.",
     ),
     click.option("--best-fit", is_flag=True, help="Also report the error after best-fit (ICP) alignment."),
+    click.option(
+        "--keep-background",
+        is_flag=True,
+        help="Compare every point: do not set the support plane and what lies outside the part's box apart.",
+    ),
+    click.option(
+        "--crop", help="Box 'xmin,ymin,zmin,xmax,ymax,zmax' (m, robot base): points outside are background."
+    ),
+    click.option(
+        "--points",
+        type=click.Path(exists=True, dir_okay=False, path_type=Path),
+        help="Check points: CSV rows name,x,y,z (m, the reference's frame), labelled with their deviation.",
+    ),
+    click.option(
+        "--section",
+        multiple=True,
+        help="Cross-section plane, 'x=V' (y=, z=) or 'x,y,z,nx,ny,nz' (m, the reference's frame). Repeat it.",
+    ),
 ]
 
 

@@ -133,13 +133,3 @@ def statistics(deviation: np.ndarray, tolerance_m: float) -> dict[str, float]:
         "max_mm": float(magnitude.max() * mm),
         "within_tolerance": float(np.mean(magnitude <= tolerance_m)),
     }
-
-
-def reference_coverage(points: np.ndarray, reference: Reference, within_m: float = 0.0015) -> float:
-    """Share of the reference surface (sampled) with a measured point within ``within_m``."""
-    if reference.mesh is not None:
-        samples, _ = sample_surface(reference.surface, 100_000, seed=0)
-    else:
-        samples = reference.points
-    distance, _ = cKDTree(points).query(samples, k=1, distance_upper_bound=within_m)
-    return float(np.mean(distance <= within_m))

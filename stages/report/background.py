@@ -1,0 +1,133 @@
+"""Separating the part's points from the fixture's and table's before any statistic.
+
+A scan of a part on a table holds table points within the comparison distance of the part's lower
+edges; compared with the part they read as millimetre deviations. Two rules take them out: points
+outside a box (the reference's bounding box grown by the comparison distance, or the user's crop box)
+and points on or under the support plane, the plane found by RANSAC near the reference's lowest face.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+SUPPORT_SEARCH_MARGIN = 0.25
+"""The support plane is searched for in the reference's footprint grown by this share of its size: the
+table around the part then outnumbers the bottom band of any one wall."""
+SUPPORT_MAX_TILT_DEG = 25.0
+"""A support plane tilted more than this from the base frame's xy plane is a wall, not a support."""
+SUPPORT_MIN_POINTS = 50
+RANSAC_SEED = 0
+RANSAC_ITERATIONS = 1000
+
+
+@dataclass(frozen=True)
+class SupportPlane:
+    """A plane ``normal . p + offset = 0`` with the normal pointing to the part's side (base frame)."""
+
+    normal: np.ndarray
+    offset: float
+    inliers: int
+
+    def signed_distance(self, points: np.ndarray) -> np.ndarray:
+        """Distance (m) of each point to the plane, positive on the part's side."""
+        return np.asarray(points @ self.normal + self.offset)
+
+
+@dataclass(frozen=True)
+class Background:
+    """Which points are background, and why.
+
+    Attributes:
+        outside_box: Points outside the box (reference box grown by the comparison distance, or the crop).
+        support: Points on the support plane (closer to it than to the part) or under it.
+        plane: The support plane found, or None.
+        box: The box used, ``(min, max)`` corners in the base frame (m).
+    """
+
+    outside_box: np.ndarray
+    support: np.ndarray
+    plane: SupportPlane | None
+    box: tuple[np.ndarray, np.ndarray]
+
+    @property
+    def mask(self) -> np.ndarray:
+        """Points that are background for either reason."""
+        return np.asarray(self.outside_box | self.support)
+
+
+def reference_box(vertices: np.ndarray, grow_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """The axis-aligned box (base frame) of the reference's points grown by ``grow_m`` on every side."""
+    return vertices.min(axis=0) - grow_m, vertices.max(axis=0) + grow_m
+
+
+def inside(points: np.ndarray, box: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """Mask of the points inside the box (faces included)."""
+    return np.asarray(np.all((points >= box[0]) & (points <= box[1]), axis=1))
+
+
+def find_support_plane(
+    points: np.ndarray, vertices: np.ndarray, band_m: float, threshold_m: float
+) -> SupportPlane | None:
+    """RANSAC plane (Open3D ``segment_plane``) among the points near the reference's lowest face.
+
+    Candidates lie within ``band_m`` of the reference's lowest z and inside its footprint grown by
+    :data:`SUPPORT_SEARCH_MARGIN`. The plane must hold :data:`SUPPORT_MIN_POINTS` inliers and be tilted
+    at most :data:`SUPPORT_MAX_TILT_DEG`; otherwise there is no support plane (a part held in the air,
+    or a crop that left the table out).
+    """
+    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+    margin = SUPPORT_SEARCH_MARGIN * float(np.max(hi[:2] - lo[:2]))
+    near = (
+        (np.abs(points[:, 2] - lo[2]) <= band_m)
+        & np.all(points[:, :2] >= lo[:2] - margin, axis=1)
+        & np.all(points[:, :2] <= hi[:2] + margin, axis=1)
+    )
+    if near.sum() < SUPPORT_MIN_POINTS:
+        return None
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[near]))
+    o3d.utility.random.seed(RANSAC_SEED)  # segment_plane samples at random: the same cloud, the same plane
+    model, inliers = cloud.segment_plane(threshold_m, 3, RANSAC_ITERATIONS)
+    normal, offset = np.asarray(model[:3], dtype=np.float64), float(model[3])
+    scale = float(np.linalg.norm(normal))
+    normal, offset = normal / scale, offset / scale
+    if len(inliers) < SUPPORT_MIN_POINTS or abs(normal[2]) < np.cos(np.radians(SUPPORT_MAX_TILT_DEG)):
+        return None
+    centre = vertices.mean(axis=0)
+    if centre @ normal + offset < 0:  # the normal points to the part
+        normal, offset = -normal, -offset
+    return SupportPlane(normal, offset, len(inliers))
+
+
+def separate(
+    points: np.ndarray,
+    deviation: np.ndarray,
+    vertices: np.ndarray,
+    grow_m: float,
+    threshold_m: float,
+    crop: tuple[np.ndarray, np.ndarray] | None = None,
+) -> Background:
+    """Mark the points that belong to the support or lie outside the box.
+
+    A point on the support plane (within ``threshold_m``) is background when it is closer to the plane
+    than to the reference: the part's walls touch the plane, and their lowest points stay the part's.
+    A point under the plane by more than ``threshold_m`` is background.
+
+    Args:
+        points: (N, 3) cloud, base frame (m).
+        deviation: (N,) deviation of each point from the reference (m).
+        vertices: The reference's points in the base frame (mesh vertices or cloud points).
+        grow_m: How far the reference's box is grown (the comparison distance).
+        threshold_m: RANSAC inlier distance of the support plane.
+        crop: A box that replaces the reference's grown box.
+    """
+    box = crop if crop is not None else reference_box(vertices, grow_m)
+    outside_box = ~inside(points, box)
+    plane = find_support_plane(points, vertices, grow_m, threshold_m)
+    support = np.zeros(len(points), dtype=bool)
+    if plane is not None:
+        s = plane.signed_distance(points)
+        support = (s < -threshold_m) | ((np.abs(s) <= threshold_m) & (np.abs(s) < np.abs(deviation)))
+    return Background(outside_box, support & ~outside_box, plane, box)
