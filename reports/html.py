@@ -21,6 +21,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from cellscan.reports.figures import (
@@ -34,7 +37,7 @@ from cellscan.reports.figures import (
 VIEW_POINTS = 60_000  # points in the 3D view: enough to read the part, small enough to load fast
 BACKGROUND_POINTS = 15_000  # background points in the 3D view: context, not detail
 UNSEEN_POINTS = 15_000  # uncovered surface samples in the 3D view
-WORST_CELL_M = 0.010  # worst regions are 10 mm cells
+WORST_LINK_M = 0.005  # out-of-tolerance points this close belong to one region
 MISSED_RGB = (255, 170, 0)  # visible surface without a measured point
 HIDDEN_RGB = (90, 70, 150)  # surface no recorded pose could see
 
@@ -112,28 +115,33 @@ def _subsample(n: int, limit: int, seed: int = 0) -> np.ndarray:
 def worst_regions(
     points: np.ndarray, deviation: np.ndarray, tolerance_m: float, top: int = 5
 ) -> list[dict[str, Any]]:
-    """Clusters (10 mm cells) of out-of-tolerance points, worst first: centre (mm), points, max and mean."""
-    bad = np.abs(deviation) > tolerance_m
-    if not bad.any():
+    """Regions of out-of-tolerance points, worst first: centre (mm), worst point, points, max and mean.
+
+    A region is a connected group of out-of-tolerance points, each within :data:`WORST_LINK_M` of
+    another: a defect is one region wherever it falls, where fixed cells would split it.
+    """
+    bad = np.flatnonzero(np.abs(deviation) > tolerance_m)
+    if not len(bad):
         return []
-    cells = np.floor(points[bad] / WORST_CELL_M).astype(np.int64)
-    keys, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.ravel()
+    pairs = cKDTree(points[bad]).query_pairs(WORST_LINK_M, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(bad), len(bad)))
+    _, inverse = connected_components(graph, directed=False)
+    counts = np.bincount(inverse)
     magnitude = np.abs(deviation[bad])
-    worst = np.zeros(len(keys))
+    worst = np.zeros(len(counts))
     np.maximum.at(worst, inverse, magnitude)
-    total = np.bincount(inverse, weights=magnitude, minlength=len(keys))
-    order = np.argsort(-(counts * worst), kind="stable")[:top]
+    total = np.bincount(inverse, weights=magnitude, minlength=len(counts))
+    centres = np.stack([np.bincount(inverse, weights=points[bad][:, k]) for k in range(3)], axis=1)
+    order = np.lexsort((centres[:, 0] / counts, -(counts * worst)))[:top]  # ties: by position
     rows = []
     for i in order:
-        members = inverse == i
-        centre = points[bad][members].mean(axis=0)
-        peak = int(np.argmax(magnitude[members]))
+        members = bad[inverse == i]
+        peak = members[int(np.argmax(np.abs(deviation[members])))]
         rows.append(
             {
-                "centre_mm": [round(float(c) * 1e3, 1) for c in centre],
-                "worst_point_m": points[bad][members][peak].tolist(),
-                "worst_mm": round(float(deviation[bad][members][peak]) * 1e3, 3),
+                "centre_mm": [round(float(c) * 1e3, 1) for c in centres[i] / counts[i]],
+                "worst_point_m": points[peak].tolist(),
+                "worst_mm": round(float(deviation[peak]) * 1e3, 3),
                 "points": int(counts[i]),
                 "max_mm": round(float(worst[i]) * 1e3, 3),
                 "mean_mm": round(float(total[i] / counts[i]) * 1e3, 3),
@@ -408,7 +416,7 @@ Background (the support plane under the part, points outside the part's box grow
 <section><h2>Histogram</h2>{histogram_svg(dev_mm, tol_mm, "deviation (mm)")}
 <p class=note>Shaded: the tolerance band ±{tol_mm:.3f} mm.</p></section>
 <section><h2>Worst regions</h2><table><tr><th>#</th><th>centre (mm, robot base)</th><th>worst (mm)</th><th>points out of tolerance</th><th>max (mm)</th><th>mean |dev| (mm)</th></tr>{worst_rows}</table>
-<p class=note>Out-of-tolerance points grouped in {WORST_CELL_M * 1e3:.0f} mm cells, ranked by count × max.</p></section>
+<p class=note>Out-of-tolerance points linked within {WORST_LINK_M * 1e3:.0f} mm form a region; ranked by count × max.</p></section>
 {_check_rows(view.check_points, tol_mm)}{_section_html(view, summary, limit_mm)}
 <section><h2>Uncertainty against the actual error</h2>{uncertainty_svg}
 <p class=note>Share of points whose deviation is within their predicted 95 % bound (1.96 σ/√n + ω): {within_bound:.1%}.</p></section>

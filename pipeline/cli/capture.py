@@ -72,6 +72,7 @@ def _sim(out: Path, fmt: Format, trajectory: JointTrajectory | None, opts: dict[
         errors=errors,
         seed=opts["seed"],
         pace=opts["pace"],
+        defect=_numbers(opts["defect"], 5, "--defect") if opts["defect"] else None,  # type: ignore[arg-type]
     )
     if opts["hand_eye"]:
         hand_eye = np.array(parse_transform(opts["hand_eye"], "--hand-eye")).reshape(4, 4)
@@ -232,6 +233,10 @@ def _hardware(
     "--queue", type=int, default=64, show_default=True, help="Frame queue size before frames are dropped."
 )
 @click.option("--seed", type=int, default=0, show_default=True, help="Simulation seed.")
+@click.option(
+    "--defect",
+    help="Sim: a bump 'x,y,z,radius,height' (m, part frame) on the simulated part, not on its STL.",
+)
 @library_errors
 def capture_command(
     out: Path, camera: Source, robot: Source, trajectory: Path | None, fmt: Format, **opts: Any

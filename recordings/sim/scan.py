@@ -12,12 +12,14 @@ import open3d as o3d
 
 from cellscan.recordings.drivers.capture import CaptureSettings, CaptureStats, capture
 from cellscan.recordings.formats.writer import Format, RecordingWriter
+from cellscan.recordings.geometry.surface import Surface
 from cellscan.recordings.models.camera import CameraIntrinsics
 from cellscan.recordings.models.robot import RobotModel
 from cellscan.recordings.models.trajectory import JointTrajectory
 from cellscan.recordings.sim import scenes, scripted
 from cellscan.recordings.sim.cell import KinematicErrors, Pace, make_cell
 from cellscan.recordings.sim.depth_camera import DepthNoiseModel
+from cellscan.recordings.sim.errors import SceneError
 from cellscan.recordings.sim.synthetic import OPTICAL_FRAME
 from cellscan.recordings.sim.truth import write_truth
 
@@ -51,6 +53,10 @@ class SimScanSpec:
         standoff_m: Camera distance to the surface.
         seed: Noise seed.
         pace: Virtual-time pacing.
+        defect: A bump ``(x, y, z, radius, height)`` (m, part frame) put on the part in the simulated
+            world only: a spherical cap of that base radius and height on the part's surface nearest
+            ``(x, y, z)``, along its normal (negative height: a dent). The part's STL, the reference,
+            stays as it is.
     """
 
     scene: str = "part_a"
@@ -67,14 +73,71 @@ class SimScanSpec:
     standoff_m: float = 0.35
     seed: int = 0
     pace: Pace = "fast"
+    defect: tuple[float, float, float, float, float] | None = None
 
 
 def scene_mesh(spec: SimScanSpec) -> o3d.geometry.TriangleMesh:
     """The scene in the robot base frame: the table, and the part on it unless the scene is the table."""
     mesh = scenes.place(scenes.load("table"), spec.base_T_part)
     if spec.scene != "table":
-        mesh += scenes.place(scenes.load(spec.scene), spec.base_T_part)
+        part = scenes.load(spec.scene)
+        if spec.defect is not None:
+            part += bump(part, *spec.defect)
+        mesh += scenes.place(part, spec.base_T_part)
     return mesh
+
+
+def bump(
+    part: o3d.geometry.TriangleMesh,
+    x: float,
+    y: float,
+    z: float,
+    radius: float,
+    height: float,
+    rings: int = 24,
+) -> o3d.geometry.TriangleMesh:
+    """A spherical cap on the part's surface nearest ``(x, y, z)``: base radius ``radius``, top ``height``.
+
+    The cap's rim lies in the tangent plane at that point, its apex ``height`` out along the normal
+    (inward for a negative height); the part's face stays under it, hidden like the inner faces of
+    the scenes' unions.
+
+    Raises:
+        SceneError: A radius or height of zero or less (in magnitude), or a height above the radius.
+    """
+    if radius <= 0 or not 0 < abs(height) <= radius:
+        raise SceneError(f"defect: expected 0 < |height| <= radius, got radius {radius} m, height {height} m")
+    _, closest, _, normals = Surface(part).exact(np.array([[x, y, z]], dtype=np.float64))
+    normal = normals[0] / np.linalg.norm(normals[0])
+    h = abs(height)
+    sphere = (radius**2 + h**2) / (2 * h)
+    theta = np.linspace(0.0, np.arcsin(radius / sphere), rings + 1)[1:]
+    phi = np.linspace(0.0, 2 * np.pi, 4 * rings, endpoint=False)
+    tt, pp = np.meshgrid(theta, phi, indexing="ij")
+    local = np.column_stack(
+        [
+            (sphere * np.sin(tt) * np.cos(pp)).ravel(),
+            (sphere * np.sin(tt) * np.sin(pp)).ravel(),
+            (sphere * np.cos(tt) - sphere + h).ravel(),
+        ]
+    )
+    local = np.vstack([[0.0, 0.0, h], local])
+    local[:, 2] *= np.sign(height)
+    n_phi = len(phi)
+    triangles = [[0, 1 + (j + 1) % n_phi, 1 + j] for j in range(n_phi)]
+    for i in range(rings - 1):
+        for j in range(n_phi):
+            a, b = 1 + i * n_phi + j, 1 + i * n_phi + (j + 1) % n_phi
+            triangles += [[a, b + n_phi, a + n_phi], [a, b, b + n_phi]]
+    u = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    frame = np.column_stack([u, np.cross(normal, u), normal])
+    cap = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(local @ frame.T + closest[0]),
+        o3d.utility.Vector3iVector(np.asarray(triangles, dtype=np.int32)),
+    )
+    cap.compute_triangle_normals()
+    return cap
 
 
 def scripted_trajectory(spec: SimScanSpec, robot: RobotModel) -> JointTrajectory:
@@ -152,6 +215,8 @@ def simulate_capture(
         "trajectory_s": trajectory.duration_s,
         "capture": {"frames_written": stats.frames_written, "frames_dropped": stats.frames_dropped},
     }
+    if spec.defect is not None:
+        extra["defect"] = list(spec.defect)
     return stats, write_truth(path, cell, mesh, extra)
 
 

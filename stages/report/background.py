@@ -21,6 +21,7 @@ SUPPORT_MAX_TILT_DEG = 25.0
 SUPPORT_MIN_POINTS = 50
 RANSAC_SEED = 0
 RANSAC_ITERATIONS = 1000
+REFITS = 20
 
 
 @dataclass(frozen=True)
@@ -89,16 +90,29 @@ def find_support_plane(
         return None
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[near]))
     o3d.utility.random.seed(RANSAC_SEED)  # segment_plane samples at random: the same cloud, the same plane
-    model, inliers = cloud.segment_plane(threshold_m, 3, RANSAC_ITERATIONS)
-    normal, offset = np.asarray(model[:3], dtype=np.float64), float(model[3])
-    scale = float(np.linalg.norm(normal))
-    normal, offset = normal / scale, offset / scale
-    if len(inliers) < SUPPORT_MIN_POINTS or abs(normal[2]) < np.cos(np.radians(SUPPORT_MAX_TILT_DEG)):
+    _, picked = cloud.segment_plane(threshold_m, 3, RANSAC_ITERATIONS)
+    # segment_plane runs in parallel threads, and its plane passes through three sampled points: two
+    # runs can return slightly different planes. Least-squares refits of the inliers, until the inlier
+    # set stops changing, settle them on one plane: the same cloud gives the same bytes.
+    candidates = points[near]
+    inliers = np.zeros(len(candidates), dtype=bool)
+    inliers[np.asarray(picked, dtype=np.int64)] = True
+    for _ in range(REFITS):
+        centroid = candidates[inliers].mean(axis=0)
+        normal = np.linalg.svd(candidates[inliers] - centroid, full_matrices=False)[2][2]
+        normal = normal if normal[2] >= 0 else -normal
+        offset = -float(normal @ centroid)
+        again = np.abs(candidates @ normal + offset) <= threshold_m
+        if np.array_equal(again, inliers) or again.sum() < SUPPORT_MIN_POINTS:
+            break
+        inliers = again
+    count = int(inliers.sum())
+    if count < SUPPORT_MIN_POINTS or abs(normal[2]) < np.cos(np.radians(SUPPORT_MAX_TILT_DEG)):
         return None
     centre = vertices.mean(axis=0)
     if centre @ normal + offset < 0:  # the normal points to the part
         normal, offset = -normal, -offset
-    return SupportPlane(normal, offset, len(inliers))
+    return SupportPlane(normal, offset, count)
 
 
 def separate(

@@ -77,3 +77,34 @@ def test_report_renders_in_chromium_without_console_errors(report: Path) -> None
     shot.unlink(missing_ok=True)
     chromium("--window-size=1400,2200", f"--screenshot={shot}", report.as_uri())
     assert shot.is_file() and shot.stat().st_size > 50_000
+
+
+@pytest.mark.slow
+def test_labels_and_sections_render_in_chromium(end_to_end: EndToEnd, tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from cellscan.pipeline.cli import cli
+
+    ws = tmp_path / "ws"
+    shutil.copytree(end_to_end.ws, ws)
+    points = tmp_path / "points.csv"
+    points.write_text("name,x,y,z\ntower_top,0.0,0.15,0.3\nplate,0.1,-0.25,0.02\n")
+    args = [
+        *end_to_end.args[3:],
+        "--points",
+        str(points),
+        "--section",
+        "x=0.05",
+        "--section",
+        "0,0,0.1,0,0,1",
+    ]
+    result = CliRunner().invoke(cli, ["report", "-o", str(ws), *args[args.index("--reference") :]])
+    assert result.exit_code == 0, result.output
+    page = ws / "report" / "report.html"
+    dom = chromium("--dump-dom", page.as_uri()).stdout
+    assert 'data-rendered="yes"' in dom
+    labels = re.findall(r'<div class="label"[^>]*>([^<]*)</div>', dom)
+    assert any(label.startswith("tower_top ") for label in labels), labels
+    assert any(label.startswith("plate ") for label in labels), labels
+    assert "<h2>Section x=0.05</h2>" in dom and "<h2>Section 0,0,0.1,0,0,1</h2>" in dom
+    assert "<h2>Check points</h2>" in dom and "°" in dom  # the transforms in mm and degrees
