@@ -50,7 +50,7 @@ def report_settings(config: Path | None, opts: dict[str, Any]) -> ReportSettings
         tolerance_m=opts["tolerance"] / 1e3,
         max_distance_m=opts["max_distance"] / 1e3,
         best_fit=opts["best_fit"],
-        keep_background=opts["keep_background"],
+        keep_background=bool(opts.get("keep_background")),
         crop=(*opts["crop"][0], *opts["crop"][1]) if opts.get("crop") else None,
         check_points=read_check_points(opts["points"]) if opts.get("points") else (),
         sections=tuple(opts.get("section") or ()),

@@ -11,7 +11,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 
 SUPPORT_SEARCH_MARGIN = 0.25
 """The support plane is searched for in the reference's footprint grown by this share of its size: the
@@ -21,6 +20,7 @@ SUPPORT_MAX_TILT_DEG = 25.0
 SUPPORT_MIN_POINTS = 50
 RANSAC_SEED = 0
 RANSAC_ITERATIONS = 1000
+RANSAC_BATCH = 50  # planes scored at once: (50, N) distances stay small
 REFITS = 20
 
 
@@ -72,7 +72,7 @@ def inside(points: np.ndarray, box: tuple[np.ndarray, np.ndarray]) -> np.ndarray
 def find_support_plane(
     points: np.ndarray, vertices: np.ndarray, band_m: float, threshold_m: float
 ) -> SupportPlane | None:
-    """RANSAC plane (Open3D ``segment_plane``) among the points near the reference's lowest face.
+    """RANSAC plane among the points near the reference's lowest face.
 
     Candidates lie within ``band_m`` of the reference's lowest z and inside its footprint grown by
     :data:`SUPPORT_SEARCH_MARGIN`. The plane must hold :data:`SUPPORT_MIN_POINTS` inliers and be tilted
@@ -88,16 +88,9 @@ def find_support_plane(
     )
     if near.sum() < SUPPORT_MIN_POINTS:
         return None
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[near]))
-    o3d.utility.random.seed(RANSAC_SEED)  # segment_plane samples at random: the same cloud, the same plane
-    _, picked = cloud.segment_plane(threshold_m, 3, RANSAC_ITERATIONS)
-    # segment_plane runs in parallel threads, and its plane passes through three sampled points: two
-    # runs can return slightly different planes. Least-squares refits of the inliers, until the inlier
-    # set stops changing, settle them on one plane: the same cloud gives the same bytes.
     candidates = points[near]
-    inliers = np.zeros(len(candidates), dtype=bool)
-    inliers[np.asarray(picked, dtype=np.int64)] = True
-    for _ in range(REFITS):
+    inliers = _ransac(candidates, threshold_m)
+    for _ in range(REFITS):  # least squares on the inliers: RANSAC's plane runs through three samples
         centroid = candidates[inliers].mean(axis=0)
         normal = np.linalg.svd(candidates[inliers] - centroid, full_matrices=False)[2][2]
         normal = normal if normal[2] >= 0 else -normal
@@ -113,6 +106,29 @@ def find_support_plane(
     if centre @ normal + offset < 0:  # the normal points to the part
         normal, offset = -normal, -offset
     return SupportPlane(normal, offset, count)
+
+
+def _ransac(points: np.ndarray, threshold_m: float) -> np.ndarray:
+    """Inlier mask of the plane through three of the points that holds the most within ``threshold_m``.
+
+    Open3D's ``segment_plane`` does this in parallel threads and returns a different plane from run to
+    run on a sparse table (tilts up to a degree apart, measured); seeded numpy sampling gives the same
+    plane for the same cloud, so the report's bytes stay the same.
+    """
+    rng = np.random.default_rng(RANSAC_SEED)
+    best, best_count = np.zeros(len(points), dtype=bool), -1
+    for _ in range(RANSAC_ITERATIONS // RANSAC_BATCH):
+        triples = points[rng.integers(0, len(points), size=(RANSAC_BATCH, 3))]
+        normals = np.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])
+        length = np.linalg.norm(normals, axis=1)
+        ok = length > 1e-12
+        normals, origins = normals[ok] / length[ok, None], triples[ok, 0]
+        within = np.abs(points @ normals.T - np.einsum("ij,ij->i", origins, normals)) <= threshold_m
+        counts = within.sum(axis=0)
+        if len(counts) and counts.max() > best_count:
+            k = int(np.argmax(counts))  # the first of equal counts
+            best, best_count = within[:, k], int(counts[k])
+    return best
 
 
 def separate(
