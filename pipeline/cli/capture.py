@@ -56,6 +56,7 @@ def _sim(out: Path, fmt: Format, trajectory: JointTrajectory | None, opts: dict[
         errors=errors,
         seed=opts["seed"],
         pace=opts["pace"],
+        defect=opts["defect"],
     )
     if opts["hand_eye"]:
         hand_eye = np.array(opts["hand_eye"]).reshape(4, 4)
@@ -274,6 +275,11 @@ def _hardware(
     "--queue", type=COUNT, default=64, show_default=True, help="Frame queue size before frames are dropped."
 )
 @click.option("--seed", type=int, default=0, show_default=True, help="Simulation seed.")
+@click.option(
+    "--defect",
+    type=FloatVector(5, "m"),
+    help="Sim: a bump 'x,y,z,radius,height' (m, part frame) on the simulated part, not on its STL.",
+)
 @library_errors
 def capture_command(
     out: Path | None, camera: Source, robot: Source, trajectory: Path | None, fmt: Format, **opts: Any
