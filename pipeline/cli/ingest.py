@@ -42,6 +42,8 @@ def settings_from(config: CellConfig, **cli: Any) -> IngestSettings:
         "base_frame": cli.get("base_frame"),
         "flange_frame": cli.get("flange_frame"),
         "flange_T_camera": cli.get("flange_T_camera"),
+        "poses": cli.get("poses"),
+        "camera_frame": cli.get("camera_frame"),
     }
     return dataclasses.replace(base, topics=topics, **{k: v for k, v in given.items() if v is not None})
 
@@ -67,7 +69,7 @@ def print_ingest(run: StageRun, ws: Path) -> None:
 @click.option("--depth-scale", type=POSITIVE_M, help="Metres per depth unit (default: from the recording).")
 @click.option("--time-offset", type=CLOCK_OFFSET_S, help="Seconds added to camera stamps to get robot time.")
 @click.option("--urdf", type=click.Path(exists=True, dir_okay=False, path_type=Path), help="Robot URDF.")
-@click.option("--base-frame", help="Robot base frame (default base_link).")
+@click.option("--base-frame", help="Robot base frame, the /tf chain's base end (default base_link).")
 @click.option("--flange-frame", help="Robot flange frame (default tool0).")
 @click.option(
     "--flange-T-camera",
@@ -75,6 +77,12 @@ def print_ingest(run: StageRun, ws: Path) -> None:
     type=TRANSFORM,
     help="Hand-eye to the depth optical frame: 'x,y,z,roll,pitch,yaw' or 'x,y,z,qx,qy,qz,qw' (m, rad).",
 )
+@click.option(
+    "--poses",
+    type=click.Choice(["auto", "joints", "tf"]),
+    help="Poses from the joint states or the /tf and /tf_static chain (default auto: joints, else /tf).",
+)
+@click.option("--camera-frame", help="Camera end of the /tf chain (default: camera_info's frame_id).")
 @force_option
 @library_errors
 def ingest_command(recording: Path, ws: Path, config: Path | None, force: bool, **cli: Any) -> None:
@@ -82,7 +90,8 @@ def ingest_command(recording: Path, ws: Path, config: Path | None, force: bool, 
 
     RECORDING is a ROS 1 bag, a ROS 2 bag folder (MCAP or sqlite3), an MCAP file or a realsense-viewer
     .bag. Topics are found by type and name; flange poses come from the joint states through the robot
-    model (--urdf, else /robot_description, else the built-in ABB IRB 2600-12/1.65).
+    model (--urdf, else /robot_description, else the built-in ABB IRB 2600-12/1.65), or, without joint
+    states or with --poses tf, from the recorded /tf and /tf_static chain.
 
     \b
     Example:

@@ -42,6 +42,15 @@ def describe(rec: Recording, verify: bool) -> dict[str, Any]:
         would_use["depth_scale"] = choice.depth_units or "default for the encoding (16UC1/mono16: 0.001 m)"
     except RecordingContentError as exc:
         would_use = {"error": str(exc)}
+    tree = _tf_tree(rec)
+    if isinstance(would_use.get("depth"), str) and "error" not in would_use:
+        would_use["poses"] = (
+            "joint states"
+            if would_use.get("joint_states")
+            else "/tf"
+            if would_use.get("tf")
+            else "none (no joint states, no /tf)"
+        )
     return {
         "path": str(rec.path),
         "format": rec.format,
@@ -50,8 +59,60 @@ def describe(rec: Recording, verify: bool) -> dict[str, Any]:
         "duration_s": (rec.end_ns - rec.start_ns) / 1e9,
         "topics": topics,
         "ingest_would_use": would_use,
+        "tf_tree": tree,
         "notes": rec.notes,
     }
+
+
+def _tf_tree(rec: Recording) -> list[dict[str, Any]] | dict[str, str]:
+    """The transform tree on /tf and /tf_static: each edge, static or dynamic, with its samples."""
+    from cellscan.recordings.formats.errors import RecordingContentError
+    from cellscan.recordings.formats.tf import TransformBuffer
+    from cellscan.recordings.formats.topics import TF_TYPES
+
+    topics = sorted(t.name for t in rec.topics.values() if t.msgtype in TF_TYPES)
+    buffer = TransformBuffer()
+    try:
+        for message in rec.messages(topics):
+            static = message.topic == "/tf_static"
+            buffer.add_message(message.msg, static=static, where=f"{rec.path}: {message.topic}")
+    except RecordingContentError as exc:
+        return {"error": str(exc)}
+    parents = {edge.child: edge.parent for edge in buffer.edges.values()}
+
+    def depth(frame: str) -> int:
+        n = 0
+        while frame in parents and n <= len(parents):  # bounded: a loop must not hang inspect
+            frame, n = parents[frame], n + 1
+        return n
+
+    # Root edges first, then down the tree, so the chain reads top to bottom.
+    edges = sorted(buffer.edges.values(), key=lambda e: (depth(e.child), e.parent, e.child))
+    return [
+        {
+            "parent": edge.parent,
+            "child": edge.child,
+            "static": edge.static,
+            "samples": len(edge.stamps),
+            "start": _time(int(edge.stamps[0])),
+            "end": _time(int(edge.stamps[-1])),
+        }
+        for edge in edges
+    ]
+
+
+def _print_tree(tree: list[dict[str, Any]] | dict[str, str]) -> None:
+    if isinstance(tree, dict):
+        click.echo(f"transforms: {tree['error']}")
+        return
+    click.echo(f"transforms: {len(tree) or 'none'}")
+    width = max((len(e["parent"]) + len(e["child"]) + 4 for e in tree), default=0)
+    for e in tree:
+        edge = f"{e['parent']} -> {e['child']}"
+        if e["static"]:
+            click.echo(f"  {edge:<{width}}  static")
+        else:
+            click.echo(f"  {edge:<{width}}  dynamic  {e['samples']} samples, {e['start']} .. {e['end']}")
 
 
 def _print(info: dict[str, Any]) -> None:
@@ -67,6 +128,7 @@ def _print(info: dict[str, Any]) -> None:
     click.echo("ingest would use:")
     for key, value in info["ingest_would_use"].items():
         click.echo(f"  {key + ':':<19}{'none' if value is None else value}")
+    _print_tree(info["tf_tree"])
     for note in info["notes"]:
         click.echo(f"note: {note}")
 

@@ -1,11 +1,12 @@
-"""Static transform trees from ``tf2_msgs/TFMessage`` and conversions between messages and matrices."""
+"""Transform trees from ``tf2_msgs/TFMessage`` (static, and over time) and message/matrix conversions."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+from scipy.spatial.transform import Rotation, Slerp
 
 from cellscan.recordings.formats.errors import RecordingContentError
 
@@ -71,3 +72,167 @@ class TransformTree:
         raise RecordingContentError(
             f"/tf_static: no chain from {parent} to {child}; frames present: {', '.join(sorted(self.frames))}"
         )
+
+
+@dataclass
+class Edge:
+    """One parent -> child transform of a tf tree, static or sampled over time.
+
+    Attributes:
+        parent: Parent frame.
+        child: Child frame.
+        static: From ``/tf_static`` (one constant transform) rather than ``/tf``.
+        stamps: Sample stamps, ns, sorted, without repeats (a static edge has its one stamp).
+        matrices: ``parent_T_child`` at each stamp, shape (n, 4, 4).
+    """
+
+    parent: str
+    child: str
+    static: bool
+    stamps: np.ndarray
+    matrices: np.ndarray
+
+    @property
+    def name(self) -> str:
+        """``parent -> child``."""
+        return f"{self.parent} -> {self.child}"
+
+    def at(self, stamps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Interpolate ``parent_T_child`` at ``stamps``; never extrapolate.
+
+        Translation is interpolated linearly and rotation by slerp between the bracketing samples; a
+        static edge holds at every stamp.
+
+        Returns:
+            A mask of the stamps the edge covers and the transforms there, shape (len(stamps), 4, 4)
+            (identity where not covered).
+        """
+        out = np.tile(np.eye(4), (len(stamps), 1, 1))
+        if self.static:
+            out[:] = self.matrices[0]
+            return np.ones(len(stamps), dtype=bool), out
+        inside = (stamps >= self.stamps[0]) & (stamps <= self.stamps[-1])
+        if not inside.any():
+            return inside, out
+        if len(self.stamps) == 1:
+            out[inside] = self.matrices[0]
+            return inside, out
+        # Offsets from the first sample keep float64 exact to the nanosecond over any recording length.
+        ts = (self.stamps - self.stamps[0]).astype(np.float64)
+        t = (stamps[inside] - self.stamps[0]).astype(np.float64)
+        slerp = Slerp(ts, Rotation.from_matrix(self.matrices[:, :3, :3]))
+        out[inside, :3, :3] = slerp(t).as_matrix()
+        for axis in range(3):
+            out[inside, axis, 3] = np.interp(t, ts, self.matrices[:, axis, 3])
+        return inside, out
+
+
+@dataclass
+class _Samples:
+    parent: str
+    static: bool
+    stamps: list[int] = field(default_factory=list)
+    matrices: list[np.ndarray] = field(default_factory=list)
+
+
+class TransformBuffer:
+    """A tf tree over time: static edges from ``/tf_static``, sampled edges from ``/tf``."""
+
+    def __init__(self) -> None:
+        self._samples: dict[str, _Samples] = {}
+        self._edges: dict[str, Edge] | None = None
+
+    def add_message(self, msg: Any, *, static: bool, where: str) -> None:
+        """Add every transform of a ``TFMessage``.
+
+        Raises:
+            RecordingContentError: A child frame is given a second parent, or is both static and dynamic.
+        """
+        self._edges = None
+        for stamped in msg.transforms:
+            parent = str(stamped.header.frame_id).lstrip("/")
+            child = str(stamped.child_frame_id).lstrip("/")
+            samples = self._samples.setdefault(child, _Samples(parent, static))
+            if samples.parent != parent or samples.static != static:
+                raise RecordingContentError(
+                    f"{where}: frame {child} has parent {parent} ({'static' if static else 'dynamic'}) but "
+                    f"earlier {samples.parent} ({'static' if samples.static else 'dynamic'}); expected one "
+                    "parent per frame"
+                )
+            stamp = stamped.header.stamp
+            samples.stamps.append(int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec))
+            samples.matrices.append(transform_to_matrix(stamped.transform))
+
+    @property
+    def edges(self) -> dict[str, Edge]:
+        """Each child frame's edge from its parent, by child name."""
+        if self._edges is None:
+            self._edges = {child: _edge(child, s) for child, s in sorted(self._samples.items())}
+        return self._edges
+
+    @property
+    def frames(self) -> set[str]:
+        """All frame names in the tree."""
+        return set(self._samples) | {s.parent for s in self._samples.values()}
+
+    def _up(self, frame: str) -> list[str]:
+        """Frames from ``frame`` up to its root."""
+        path = [frame]
+        while path[-1] in self._samples:
+            parent = self._samples[path[-1]].parent
+            if parent in path:
+                raise RecordingContentError(f"/tf: frames form a loop at {parent}")
+            path.append(parent)
+        return path
+
+    def chain(self, parent: str, child: str) -> list[tuple[Edge, bool]]:
+        """The edges from ``parent`` to ``child``, each with whether it is walked child to parent.
+
+        Raises:
+            RecordingContentError: The frames are not connected.
+        """
+        up_child, up_parent = self._up(child), self._up(parent)
+        common = next((f for f in up_parent if f in up_child), None)
+        if common is None:
+            raise RecordingContentError(
+                f"/tf: no chain from {parent} to {child}; frames present: {', '.join(sorted(self.frames))}"
+            )
+        inverted = [(self.edges[f], True) for f in up_parent[: up_parent.index(common)]]
+        forward = [(self.edges[f], False) for f in reversed(up_child[: up_child.index(common)])]
+        return inverted + forward
+
+    def lookup(
+        self, parent: str, child: str, stamps: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
+        """Return ``parent_T_child`` at each stamp, composed from each edge interpolated there.
+
+        Returns:
+            A mask of the stamps every edge of the chain covers, ``parent_T_child`` at those stamps, and
+            by edge name the number of stamps that edge does not cover.
+
+        Raises:
+            RecordingContentError: The frames are not connected.
+        """
+        inside = np.ones(len(stamps), dtype=bool)
+        result = np.tile(np.eye(4), (len(stamps), 1, 1))
+        missing: dict[str, int] = {}
+        for edge, inverted in self.chain(parent, child):
+            covered, matrices = edge.at(stamps)
+            if not covered.all():
+                missing[edge.name] = int(np.count_nonzero(~covered))
+            inside &= covered
+            result = result @ (np.stack([invert(m) for m in matrices]) if inverted else matrices)
+        return inside, result[inside], missing
+
+
+def _edge(child: str, samples: _Samples) -> Edge:
+    stamps = np.asarray(samples.stamps, dtype=np.int64)
+    matrices = np.asarray(samples.matrices, dtype=np.float64).reshape(-1, 4, 4)
+    if samples.static:
+        # A re-published static transform replaces the earlier one, as tf2 does.
+        return Edge(samples.parent, child, True, stamps[-1:], matrices[-1:])
+    order = np.argsort(stamps, kind="stable")
+    stamps, matrices = stamps[order], matrices[order]
+    keep = np.ones(len(stamps), dtype=bool)
+    keep[1:] = np.diff(stamps) > 0
+    return Edge(samples.parent, child, False, stamps[keep], matrices[keep])

@@ -36,6 +36,7 @@ class TopicChoice:
     camera_info: str
     joint_states: str | None
     tf_static: str | None
+    tf: str | None
     robot_description: str | None
     depth_units: str | None
 
@@ -45,6 +46,7 @@ class TopicChoice:
             self.camera_info,
             self.joint_states,
             self.tf_static,
+            self.tf,
             self.robot_description,
             self.depth_units,
         ]
@@ -143,6 +145,14 @@ def find_joint_states(rec: Recording) -> str | None:
     return chosen
 
 
+def find_tf(rec: Recording) -> str | None:
+    """Pick the dynamic transform topic: ``/tf``, or the only ``TFMessage`` topic besides ``/tf_static``."""
+    names = [n for n in _of_type(rec, *TF_TYPES) if n != "/tf_static"]
+    if "/tf" in names:
+        return "/tf"
+    return names[0] if len(names) == 1 else None
+
+
 def find_depth_units(rec: Recording, depth: str) -> str | None:
     """Find the realsense-viewer Depth Units option of the sensor that recorded ``depth``."""
     options = [n for n in _of_type(rec, FLOAT32) if DEPTH_UNITS.search(n)]
@@ -181,6 +191,7 @@ def choose_topics(rec: Recording, overrides: TopicOverrides) -> TopicChoice:
         camera_info=info,
         joint_states=joints,
         tf_static=_optional(rec, TF_TYPES, "/tf_static") if "/tf_static" in rec.topics else None,
+        tf=find_tf(rec),
         robot_description=description,
         depth_units=find_depth_units(rec, depth),
     )

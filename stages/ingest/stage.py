@@ -11,7 +11,7 @@ import json
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import pyarrow as pa
@@ -22,18 +22,21 @@ from cellscan.recordings.errors import RecordingError
 from cellscan.recordings.formats.depth import decode_depth, default_depth_scale
 from cellscan.recordings.formats.reader import Recording, open_recording
 from cellscan.recordings.formats.stamps import stamp_ns
-from cellscan.recordings.formats.tf import TransformTree
+from cellscan.recordings.formats.tf import TransformBuffer, TransformTree
 from cellscan.recordings.formats.topics import TopicChoice, TopicOverrides, choose_topics
 from cellscan.recordings.models.camera import CameraIntrinsics
 from cellscan.recordings.models.robot import RobotModel
 from cellscan.stages.ingest.errors import IngestError
 from cellscan.stages.ingest.frames import FrameWriter
 from cellscan.stages.ingest.joints import JointSamples, interpolate
+from cellscan.stages.ingest.tfposes import tf_poses
 
 Progress = Callable[[int, int], None]
 """Called with (frames done, frames in the recording) as frames stream."""
 
 MATRIX = pa.list_(pa.float64(), 16)
+
+PoseSource = Literal["auto", "joints", "tf"]
 
 
 @dataclass(frozen=True)
@@ -49,6 +52,10 @@ class IngestSettings:
         flange_frame: Robot flange frame name.
         flange_T_camera: Hand-eye transform (row-major 16 floats) to the depth optical frame; None takes
             the recording's /tf_static chain.
+        poses: Where poses come from: ``joints`` (forward kinematics of the joint states), ``tf`` (the
+            recorded /tf and /tf_static chain from the base frame to the camera frame), or ``auto``
+            (joints, or /tf when the recording has no joint states).
+        camera_frame: The chain's camera end for /tf poses; None takes camera_info's ``frame_id``.
     """
 
     topics: TopicOverrides = field(default_factory=TopicOverrides)
@@ -58,12 +65,19 @@ class IngestSettings:
     base_frame: str = "base_link"
     flange_frame: str = "tool0"
     flange_T_camera: tuple[float, ...] | None = None
+    poses: PoseSource = "auto"
+    camera_frame: str | None = None
 
     def to_params(self) -> dict[str, Any]:
-        """JSON-ready parameters for the manifest."""
+        """JSON-ready parameters for the manifest (the pose options only when not their defaults)."""
         params = asdict(self)
         params["urdf"] = str(self.urdf) if self.urdf else None
         params["flange_T_camera"] = list(self.flange_T_camera) if self.flange_T_camera else None
+        # Left out at their defaults so that existing workspaces' parameters, and their caching, hold.
+        if self.poses == "auto":
+            del params["poses"]
+        if self.camera_frame is None:
+            del params["camera_frame"]
         return params
 
 
@@ -84,6 +98,7 @@ class _Metadata:
     camera_messages: int = 0
     joints: JointSamples = field(default_factory=JointSamples)
     tf: TransformTree = field(default_factory=TransformTree)
+    tf_buffer: TransformBuffer = field(default_factory=TransformBuffer)
     robot_description: str | None = None
     depth_units: float | None = None
 
@@ -122,14 +137,27 @@ def ingest(
             )
         scale, scale_source = _depth_scale(settings, meta, rec, topics, frames.encodings)
         robot = _robot_model(settings, meta, rec)
-        hand_eye, hand_eye_source = _hand_eye(settings, meta, camera, summary)
         _write_camera(out_dir / "camera.parquet", camera, topics, scale, scale_source)
-        stamps, positions = _joint_table(rec, topics, meta, robot, summary)
+        tf_counts: dict[str, Any] = {}
+        if _poses_from_tf(settings, topics, meta, rec):
+            has_joints = topics.joint_states is not None and bool(meta.joints.stamps)
+            stamps, positions = (
+                _joint_table(rec, topics, meta, robot, summary)
+                if has_joints
+                else (np.zeros(0, dtype=np.int64), np.zeros((0, len(robot.joint_names))))
+            )
+            poses, tf_counts, hand_eye_source = _write_tf_poses(
+                out_dir / "poses.parquet", rec, frames.stamps, settings, meta, camera, summary
+            )
+            outside = 0  # the frames the /tf chain misses are counted in tf_counts
+        else:
+            hand_eye, hand_eye_source = _hand_eye(settings, meta, camera, summary)
+            stamps, positions = _joint_table(rec, topics, meta, robot, summary)
+            poses, outside = _write_poses(
+                out_dir / "poses.parquet", frames.stamps, settings, robot, stamps, positions, hand_eye
+            )
         _write_joints(
             out_dir / "joints.parquet", robot, stamps, positions, _model_label(settings, meta, robot)
-        )
-        poses, outside = _write_poses(
-            out_dir / "poses.parquet", frames.stamps, settings, robot, stamps, positions, hand_eye
         )
         if outside and len(stamps):
             summary.warnings.append(
@@ -152,6 +180,7 @@ def ingest(
             "frames_outside_joint_data": outside,
             "robot_model": _model_label(settings, meta, robot),
             "hand_eye_source": hand_eye_source,
+            **tf_counts,
         }
         if rec.recovery is not None:
             summary.counts["recovered"] = rec.recovery.to_json()
@@ -176,6 +205,9 @@ def _read_metadata(rec: Recording, topics: TopicChoice) -> _Metadata:
             meta.joints.add(message.msg, message.log_time_ns, where)
         elif message.topic == topics.tf_static:
             meta.tf.add_message(message.msg)
+            meta.tf_buffer.add_message(message.msg, static=True, where=where)
+        elif message.topic == topics.tf:
+            meta.tf_buffer.add_message(message.msg, static=False, where=where)
         elif message.topic == topics.robot_description:
             meta.robot_description = str(message.msg.data)
         elif message.topic == topics.depth_units:
@@ -379,16 +411,115 @@ def _write_poses(
     robot_stamps = camera_stamps + round(settings.time_offset_s * 1e9)
     inside, q = interpolate(stamps, positions, robot_stamps)
     base_T_flange = robot.fk(q) if len(q) else np.zeros((0, 4, 4))
+    base_T_camera = base_T_flange @ hand_eye if hand_eye is not None else None
+    _write_pose_table(path, camera_stamps, robot_stamps, inside, base_T_flange, base_T_camera, hand_eye)
+    return len(q), int(np.count_nonzero(~inside))
+
+
+def _write_pose_table(
+    path: Path,
+    camera_stamps: np.ndarray,
+    robot_stamps: np.ndarray,
+    inside: np.ndarray,
+    base_T_flange: np.ndarray | None,
+    base_T_camera: np.ndarray | None,
+    hand_eye: np.ndarray | None,
+) -> None:
+    """Write ``poses.parquet``: one row per posed frame; a missing transform is a null column."""
+    n = int(np.count_nonzero(inside))
+
+    def column(matrices: np.ndarray | None) -> pa.Array:
+        return pa.nulls(n, MATRIX) if matrices is None else pa.array(list(matrices.reshape(-1, 16)), MATRIX)
+
     columns: dict[str, pa.Array] = {
         "index": pa.array(np.flatnonzero(inside), pa.int32()),
         "stamp_ns": pa.array(camera_stamps[inside], pa.int64()),
         "robot_stamp_ns": pa.array(robot_stamps[inside], pa.int64()),
-        "base_T_flange": pa.array(list(base_T_flange.reshape(-1, 16)), MATRIX),
+        "base_T_flange": column(base_T_flange),
+        "base_T_camera": column(base_T_camera),
     }
-    if hand_eye is not None:
-        columns["base_T_camera"] = pa.array(list((base_T_flange @ hand_eye).reshape(-1, 16)), MATRIX)
-    else:
-        columns["base_T_camera"] = pa.nulls(len(q), MATRIX)
     metadata = {"flange_T_camera": json.dumps(None if hand_eye is None else hand_eye.reshape(-1).tolist())}
     _write_table(path, pa.table(columns), metadata)
-    return len(q), int(np.count_nonzero(~inside))
+
+
+def _poses_from_tf(settings: IngestSettings, topics: TopicChoice, meta: _Metadata, rec: Recording) -> bool:
+    """Whether poses come from the transform tree: asked for, or ``auto`` with /tf but no joint states."""
+    if settings.poses == "joints":
+        return False
+    if settings.poses == "tf":
+        if not meta.tf_buffer.frames:
+            raise IngestError(
+                f"{rec.path}: --poses tf but the recording has no transforms (tf2_msgs/msg/TFMessage on /tf "
+                "or /tf_static)"
+            )
+        return True
+    no_joints = topics.joint_states is None or not (meta.joints.stamps or meta.joints.skipped)
+    return no_joints and topics.tf is not None and bool(meta.tf_buffer.frames)
+
+
+def _write_tf_poses(
+    path: Path,
+    rec: Recording,
+    frame_stamps: list[int],
+    settings: IngestSettings,
+    meta: _Metadata,
+    camera: CameraIntrinsics,
+    summary: IngestSummary,
+) -> tuple[int, dict[str, Any], str]:
+    """Pose the frames from the /tf and /tf_static chain.
+
+    Returns:
+        The number of poses, the /tf counts for the manifest, and the hand-eye source.
+    """
+    camera_frame = settings.camera_frame or camera.frame_id
+    if not camera_frame:
+        raise IngestError(
+            f"{rec.path}: camera_info has no frame_id, so the camera end of the /tf chain is unknown; "
+            "name it with --camera-frame"
+        )
+    hand_eye = (
+        None
+        if settings.flange_T_camera is None
+        else np.asarray(settings.flange_T_camera, dtype=np.float64).reshape(4, 4)
+    )
+    camera_stamps = np.asarray(frame_stamps, dtype=np.int64)
+    robot_stamps = camera_stamps + round(settings.time_offset_s * 1e9)
+    found = tf_poses(
+        meta.tf_buffer,
+        settings.base_frame,
+        settings.flange_frame,
+        camera_frame,
+        hand_eye,
+        robot_stamps,
+        f"{rec.path}: /tf",
+    )
+    _write_pose_table(
+        path,
+        camera_stamps,
+        robot_stamps,
+        found.inside,
+        found.base_T_flange,
+        found.base_T_camera,
+        found.flange_T_camera,
+    )
+    outside = int(np.count_nonzero(~found.inside))
+    if outside:
+        edges = ", ".join(
+            f"{name} ({n} frames; samples {_span(meta.tf_buffer, name)})" for name, n in found.missing.items()
+        )
+        summary.warnings.append(
+            f"{outside} of {len(frame_stamps)} frames lie outside the /tf data at their stamps and have no "
+            f"pose (not extrapolated): {edges}"
+        )
+    counts = {
+        "pose_source": f"/tf {found.chain}",
+        "frames_outside_tf_data": outside,
+        "frames_outside_tf_edges": found.missing,
+        "tf_edges": {edge.name: len(edge.stamps) for edge in meta.tf_buffer.edges.values()},
+    }
+    return int(np.count_nonzero(found.inside)), counts, found.hand_eye_source
+
+
+def _span(buffer: TransformBuffer, name: str) -> str:
+    edge = next(e for e in buffer.edges.values() if e.name == name)
+    return f"{edge.stamps[0] / 1e9:.3f} .. {edge.stamps[-1] / 1e9:.3f} s"
