@@ -10,7 +10,7 @@ CONFIG_ARG := $(if $(CONFIG),--config $(CONFIG),)
 DEMO_WS ?= demo-ws
 MYPY_SHIM := .mypy_shim
 # The merge kernels' A/B bench compares this tree's speed with this commit's (before their refactor).
-KERNELS_BASE ?= 0931ce8a268d95ab2fd6f0375c0a341569781746
+KERNELS_BASE ?= b75cbc0e6d63b5ee5521f9408a3978775a5a1849
 
 .PHONY: setup test test-fast lint format ingest inspect capture merge report scans scenes demo bench golden clean
 
