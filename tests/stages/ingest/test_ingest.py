@@ -327,3 +327,24 @@ def test_not_a_recording(tmp_path: Path) -> None:
     path.write_text("hello")
     with pytest.raises(RecordingFormatError, match=r"notes.bag: not a recording \(starts with b'hello'\)"):
         run(path, tmp_path)
+
+
+def test_joint_samples_logged_out_of_order_are_sorted_and_said() -> None:
+    from types import SimpleNamespace
+
+    from cellscan.recordings.models.robot import RobotModel
+    from cellscan.stages.ingest.joints import JointSamples
+    from cellscan.stages.ingest.stage import JOINT_SKIPS
+
+    robot = RobotModel.builtin()
+    samples = JointSamples()
+    for stamp in (3, 1, 2, 2):
+        msg = SimpleNamespace(name=robot.joint_names, position=[0.1 * stamp] * 6, header=None)
+        samples.add(msg, stamp, "rec: /joint_states")
+    stamps, rows = samples.table(robot, "rec: /joint_states")
+    assert stamps.tolist() == [1, 2, 3] and rows[:, 0].tolist() == pytest.approx([0.1, 0.2, 0.3])
+    assert samples.skipped == {"reordered": 1, "duplicate_stamp": 1}
+    assert (
+        JOINT_SKIPS["reordered"].format(n=1)
+        == "1 joint sample(s) were logged out of stamp order; sorted by stamp"
+    )
