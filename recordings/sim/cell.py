@@ -95,6 +95,9 @@ class SimulatedCell:
         joint_rate_hz: Joint-state rate.
         pace: Virtual-time pacing.
         start_ns: Robot-clock stamp of the trajectory's start.
+        joint_noise_rad: Standard deviation of the Gaussian noise on each reported joint sample (the
+            robot's repeatability: the controller reports angles the arm does not quite hold).
+        seed: Seed of that noise.
     """
 
     robot: RobotModel
@@ -105,6 +108,8 @@ class SimulatedCell:
     joint_rate_hz: float = 300.0
     pace: Pace = "fast"
     start_ns: int = 1_700_000_000 * 10**9
+    joint_noise_rad: float = 0.0
+    seed: int = 0
     frames: list[FrameTruth] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -182,13 +187,19 @@ class SimulatedRobot(RobotDriver):
         """Joint states on the robot clock, sampled from the trajectory's start to its end."""
         trajectory = self.cell.trajectory()
         count = int(np.floor(trajectory.duration_s * self.cell.joint_rate_hz + 1e-9)) + 1
+        # Its own generator (the camera's runs in another thread): the same seed, the same samples.
+        rng = np.random.default_rng([self.cell.seed, 1])
+        sigma = self.cell.joint_noise_rad
         for k in range(count):
             if self._stop.is_set():
                 return
             t = trajectory.t_s[0] + k / self.cell.joint_rate_hz
             self.cell.wait_until(t - trajectory.t_s[0])
             stamp = self.cell.start_ns + round((t - trajectory.t_s[0]) * 1e9)
-            yield JointSample(stamp, self.cell.reported(t))
+            reported = self.cell.reported(t)
+            if sigma > 0:
+                reported = reported + rng.normal(0.0, sigma, reported.shape)
+            yield JointSample(stamp, reported)
 
 
 class SimulatedCamera(CameraDriver):
@@ -242,6 +253,7 @@ def make_cell(
     joint_rate_hz: float = 300.0,
     pace: Pace = "fast",
     seed: int = 0,
+    joint_noise_rad: float = 0.0,
 ) -> tuple[SimulatedCell, SimulatedCamera, SimulatedRobot]:
     """Build a simulated cell and its two drivers."""
     cell = SimulatedCell(
@@ -252,5 +264,7 @@ def make_cell(
         fps=fps,
         joint_rate_hz=joint_rate_hz,
         pace=pace,
+        joint_noise_rad=joint_noise_rad,
+        seed=seed,
     )
     return cell, SimulatedCamera(cell), SimulatedRobot(cell)

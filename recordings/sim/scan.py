@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 import open3d as o3d
+from scipy.spatial.transform import Rotation
 
 from cellscan.recordings.drivers.capture import CaptureSettings, CaptureStats, capture
 from cellscan.recordings.formats.writer import Format, RecordingWriter
@@ -51,6 +53,17 @@ class SimScanSpec:
         standoff_m: Camera distance to the surface.
         seed: Noise seed.
         pace: Virtual-time pacing.
+        hand_eye_error: For calibration recordings, (metres, radians): the true hand-eye is
+            ``flange_T_camera`` moved by this translation along a random direction and turned by this
+            angle about a random axis (seeded), while ``/tf_static`` gets ``flange_T_camera``, the
+            nominal one a CAD model gives. None: :data:`CALIBRATION_HAND_EYE_ERROR` for calibration
+            recordings, none for scans.
+        joint_noise_rad: Per-sample noise of the reported joints (robot repeatability). None:
+            :data:`CALIBRATION_JOINT_NOISE_RAD` for calibration recordings, none for scans.
+        depth_scale_bias: Replaces the depth model's scale bias. None: :data:`CALIBRATION_DEPTH_SCALE_BIAS`
+            for calibration recordings, the depth model's own for scans.
+        true_flange_T_camera: For calibration recordings, the true hand-eye itself (overrides
+            ``hand_eye_error``); a scan of the same cell passes it as ``flange_T_camera``.
     """
 
     scene: str = "part_a"
@@ -67,6 +80,54 @@ class SimScanSpec:
     standoff_m: float = 0.35
     seed: int = 0
     pace: Pace = "fast"
+    hand_eye_error: tuple[float, float] | None = None
+    joint_noise_rad: float | None = None
+    depth_scale_bias: float | None = None
+    true_flange_T_camera: np.ndarray | None = None
+
+
+CALIBRATION_HAND_EYE_ERROR = (0.010, float(np.radians(3.0)))
+"""How far a calibration recording's true hand-eye lies from its nominal one: 10 mm and 3 degrees, what
+a housing drawn in CAD and a camera seated in it by hand leave."""
+
+CALIBRATION_JOINT_NOISE_RAD = 5e-5
+"""Per-sample joint noise of calibration recordings: about 0.05-0.08 mm at the flange 1.0-1.6 m from the
+axes, the order of the IRB 2600's 0.04 mm pose repeatability."""
+
+CALIBRATION_DEPTH_SCALE_BIAS = 0.003
+"""Depth-scale error of calibration recordings: 0.3 %, 1.1 mm at 0.38 m, within Intel's 2 % absolute
+accuracy of a factory-calibrated D415 and not removed by averaging."""
+
+CALIBRATION_STANDOFFS_M = (0.34, 0.42)
+"""Calibration stops alternate between two distances inside the 0.30-0.45 m band, so that a depth-scale
+error is told apart from the hand-eye's translation along the optical axis."""
+
+
+def true_hand_eye(spec: SimScanSpec) -> np.ndarray:
+    """The hand-eye the simulated cell really has (``flange_T_camera`` for scans)."""
+    if spec.kind != "calibration":
+        return spec.flange_T_camera
+    if spec.true_flange_T_camera is not None:
+        return spec.true_flange_T_camera
+    metres, radians = spec.hand_eye_error or CALIBRATION_HAND_EYE_ERROR
+    rng = np.random.default_rng([spec.seed, 2])
+    direction, axis = rng.normal(size=3), rng.normal(size=3)
+    error = np.eye(4)
+    error[:3, :3] = Rotation.from_rotvec(radians * axis / np.linalg.norm(axis)).as_matrix()
+    error[:3, 3] = metres * direction / np.linalg.norm(direction)
+    return spec.flange_T_camera @ error
+
+
+def _sim_errors(spec: SimScanSpec) -> tuple[float, DepthNoiseModel]:
+    calibration = spec.kind == "calibration"
+    joint_noise = spec.joint_noise_rad
+    if joint_noise is None:
+        joint_noise = CALIBRATION_JOINT_NOISE_RAD if calibration else 0.0
+    bias = spec.depth_scale_bias
+    if bias is None and calibration:
+        bias = CALIBRATION_DEPTH_SCALE_BIAS
+    noise = spec.noise if bias is None else dataclasses.replace(spec.noise, depth_scale_bias=bias)
+    return joint_noise, noise
 
 
 def scene_mesh(spec: SimScanSpec) -> o3d.geometry.TriangleMesh:
@@ -87,6 +148,7 @@ def scripted_trajectory(spec: SimScanSpec, robot: RobotModel) -> JointTrajectory
             flange_T_camera=spec.flange_T_camera,
             table_z_m=table_z,
             centre_xy=centre,
+            standoffs_m=CALIBRATION_STANDOFFS_M,
             rate_hz=spec.fps,
         )
         return trajectory
@@ -129,18 +191,21 @@ def simulate_capture(
     if max_frames is not None:
         trajectory = _cut(trajectory, (max_frames - 1) / spec.fps)
     mesh = scene_mesh(spec)
+    joint_noise, noise = _sim_errors(spec)
     cell, camera, robot_driver = make_cell(
         [mesh],
         d415_intrinsics(spec.width, spec.height),
-        spec.noise,
-        spec.flange_T_camera,
+        noise,
+        true_hand_eye(spec),
         robot=robot,
         errors=spec.errors,
         fps=spec.fps,
         joint_rate_hz=spec.joint_rate_hz,
         pace=spec.pace,
         seed=spec.seed,
+        joint_noise_rad=joint_noise,
     )
+    # /tf_static gets the nominal hand-eye: for a calibration recording, not the truth.
     settings = CaptureSettings(drop_when_full=spec.pace == "realtime", flange_T_camera=spec.flange_T_camera)
     with RecordingWriter(path, fmt) as writer, camera, robot_driver:
         stats = capture(camera, robot_driver, trajectory, writer, robot, settings, on_frame)
@@ -152,6 +217,9 @@ def simulate_capture(
         "trajectory_s": trajectory.duration_s,
         "capture": {"frames_written": stats.frames_written, "frames_dropped": stats.frames_dropped},
     }
+    if spec.kind == "calibration":
+        extra["nominal_flange_T_camera"] = spec.flange_T_camera.reshape(-1).tolist()
+        extra["joint_noise_rad"] = joint_noise
     return stats, write_truth(path, cell, mesh, extra)
 
 

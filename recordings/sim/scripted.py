@@ -370,6 +370,7 @@ def calibration_trajectory(
     centre_xy: tuple[float, float] = (1.1, 0.0),
     standoff_m: float = 0.38,
     tilts_deg: Sequence[float] = (-25.0, 0.0, 25.0),
+    standoffs_m: Sequence[float] | None = None,
     dwell_s: float = 1.0,
     move_s: float = 2.0,
     rate_hz: float = 30.0,
@@ -387,6 +388,9 @@ def calibration_trajectory(
         centre_xy: Point on the table every stop looks at (m, base frame).
         standoff_m: Distance along the optical axis from the camera to that point (m).
         tilts_deg: Tilt angles about each camera axis; the stops are their full grid.
+        standoffs_m: When given, stop k uses ``standoffs_m[k % len(standoffs_m)]`` instead of
+            ``standoff_m``: stops at two distances separate a depth-scale error from the hand-eye's
+            translation along the optical axis.
         dwell_s: Time at rest at each stop.
         move_s: Time of each move between stops.
         rate_hz: Sample rate.
@@ -397,17 +401,63 @@ def calibration_trajectory(
     Raises:
         ScriptedTrajectoryError: A stop is out of reach, or a joint or velocity limit is violated.
     """
+    if not tilts_deg:
+        raise ScriptedTrajectoryError(
+            "calibration_trajectory: dwell, move, rate must be positive and tilts non-empty"
+        )
+    distances = list(standoffs_m) if standoffs_m else [standoff_m]
+    stops = [(a, b, distances[k % len(distances)]) for k, (a, b) in enumerate(_serpentine(tilts_deg))]
+    return calibration_stops_trajectory(
+        stops,
+        robot=robot,
+        flange_T_camera=flange_T_camera,
+        table_z_m=table_z_m,
+        centre_xy=centre_xy,
+        dwell_s=dwell_s,
+        move_s=move_s,
+        rate_hz=rate_hz,
+    )
+
+
+def calibration_stops_trajectory(
+    stops: Sequence[tuple[float, float, float]],
+    *,
+    robot: RobotModel | None = None,
+    flange_T_camera: npt.ArrayLike = DEFAULT_FLANGE_T_CAMERA,
+    table_z_m: float = 0.0,
+    centre_xy: tuple[float, float] = (1.1, 0.0),
+    dwell_s: float = 1.0,
+    move_s: float = 2.0,
+    rate_hz: float = 30.0,
+) -> tuple[JointTrajectory, list[tuple[float, float]]]:
+    """Stops at given tilts and distances, visited in order (see :func:`calibration_trajectory`).
+
+    Args:
+        stops: Per stop (tilt about camera x deg, tilt about camera y deg, standoff m).
+        robot: The robot model; the built-in ABB IRB 2600 when None.
+        flange_T_camera: (4, 4) hand-eye transform tool0 -> optical frame.
+        table_z_m: Height of the table top in the base frame (m).
+        centre_xy: Point on the table every stop looks at (m, base frame).
+        dwell_s: Time at rest at each stop.
+        move_s: Time of each move between stops.
+        rate_hz: Sample rate.
+
+    Returns:
+        The trajectory, and the ``(start, end)`` times (s) of each stop.
+
+    Raises:
+        ScriptedTrajectoryError: A stop is out of reach, or a joint or velocity limit is violated.
+    """
     robot = robot or _builtin_robot()
     label = "calibration_trajectory"
-    if dwell_s <= 0 or move_s <= 0 or rate_hz <= 0 or not tilts_deg:
-        raise ScriptedTrajectoryError(f"{label}: dwell, move, rate must be positive and tilts non-empty")
+    if dwell_s <= 0 or move_s <= 0 or rate_hz <= 0 or not stops:
+        raise ScriptedTrajectoryError(f"{label}: dwell, move, rate must be positive and stops non-empty")
     centre = np.array([centre_xy[0], centre_xy[1], table_z_m])
-    cameras = [_tilted_camera(centre, standoff_m, a, b) for a, b in _serpentine(tilts_deg)]
     hand_eye = np.asarray(flange_T_camera, dtype=np.float64)
-    stops = [_home(robot)]
-    for i, camera in enumerate(cameras):
-        stops.append(_ik(robot, camera, hand_eye, stops[-1], i, label))
-    trajectory, windows = _stop_and_go(robot, np.array(stops[1:]), dwell_s, move_s, rate_hz)
+    joints = [_home(robot)]
+    for i, (a, b, standoff) in enumerate(stops):
+        joints.append(_ik(robot, tilted_camera(centre, standoff, a, b), hand_eye, joints[-1], i, label))
+    trajectory, windows = _stop_and_go(robot, np.array(joints[1:]), dwell_s, move_s, rate_hz)
     _check_limits(robot, trajectory, label)
     return trajectory, windows
 
@@ -417,7 +467,11 @@ def _serpentine(tilts_deg: Sequence[float]) -> list[tuple[float, float]]:
     return [(float(a), float(b)) for row in rows for a, b in row]
 
 
-def _tilted_camera(centre: Array, standoff_m: float, about_x_deg: float, about_y_deg: float) -> Array:
+def tilted_camera(centre: Array, standoff_m: float, about_x_deg: float, about_y_deg: float) -> Array:
+    """Camera pose looking at ``centre`` from ``standoff_m``, tilted about its x then its y axis.
+
+    Untilted, it looks straight down with image up pointing away from the robot.
+    """
     eye = centre + np.array([0.0, 0.0, standoff_m])
     down = look_at(eye, centre, _radial_hint(pose((centre[0], centre[1], centre[2]), (0.0, 0.0, 0.0))))
     tilt = Rotation.from_euler("XY", [about_x_deg, about_y_deg], degrees=True).as_matrix()
