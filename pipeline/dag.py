@@ -105,10 +105,30 @@ def _ingest_defaults() -> Settings:
     return IngestSettings()
 
 
+def _calibrate(c: StageCall) -> StageResult:
+    from cellscan.stages import calibrate
+
+    return calibrate.calibrate(c.sources["calibration"], c.settings, c.out_dir, c.progress)
+
+
+def _calibrate_defaults() -> Settings:
+    from cellscan.stages.calibrate import CalibrateSettings
+
+    return CalibrateSettings()
+
+
+def _calibrate_import(c: StageCall) -> StageResult:
+    from cellscan.stages import calibrate
+
+    return calibrate.import_hand_eye(c.sources["hand_eye"], c.out_dir)
+
+
 def _merge(c: StageCall) -> StageResult:
     from cellscan.stages import merge
 
-    return merge.merge(c.upstream["ingest"], c.settings, c.out_dir, c.progress)
+    return merge.merge(
+        c.upstream["ingest"], c.settings, c.out_dir, c.progress, calibrate_dir=c.upstream.get("calibrate")
+    )
 
 
 def _merge_defaults() -> Settings:
@@ -148,6 +168,19 @@ def _report_defaults() -> Settings:
     return ReportSettings()
 
 
+@dataclass(frozen=True)
+class NoSettings:
+    """Settings of a stage that has none."""
+
+    def to_params(self) -> dict[str, Any]:
+        """No parameters."""
+        return {}
+
+
+def _no_settings() -> Settings:
+    return NoSettings()
+
+
 STAGES: dict[str, Stage] = {
     "ingest": Stage(
         name="ingest",
@@ -158,11 +191,32 @@ STAGES: dict[str, Stage] = {
         call=_ingest,
         defaults=_ingest_defaults,
     ),
+    "calibrate": Stage(
+        name="calibrate",
+        summary="flange_T_camera (and depth scale, time offset) from a recording of a plane",
+        sources=("calibration",),
+        upstream=(),
+        outputs=("hand_eye.parquet", "residuals.parquet", "calibration.html"),
+        call=_calibrate,
+        defaults=_calibrate_defaults,
+    ),
+    "calibrate-import": Stage(
+        name="calibrate-import",
+        summary="reuse the hand_eye.parquet of another calibration workspace",
+        sources=("hand_eye",),
+        upstream=(),
+        outputs=("hand_eye.parquet",),
+        call=_calibrate_import,
+        defaults=_no_settings,
+        folder="calibrate",
+        in_runs=False,
+    ),
     "merge": Stage(
         name="merge",
         summary="merge the posed frames into one cloud with per-point uncertainty",
         sources=(),
         upstream=("ingest",),
+        optional=("calibrate",),
         outputs=("cloud.ply", "voxels.parquet"),
         call=_merge,
         defaults=_merge_defaults,
@@ -189,6 +243,20 @@ STAGES: dict[str, Stage] = {
         defaults=_report_defaults,
     ),
 }
+
+
+def required(target: str, stages: Mapping[str, Stage] | None = None) -> set[str]:
+    """The stages ``target`` cannot run without: itself and, recursively, their required upstream."""
+    table = STAGES if stages is None else stages
+    out: set[str] = set()
+    todo = [target]
+    while todo:
+        name = todo.pop()
+        if name in out or name not in table:
+            continue
+        out.add(name)
+        todo.extend(table[name].upstream)
+    return out
 
 
 def order(target: str, stages: Mapping[str, Stage] | None = None) -> list[str]:

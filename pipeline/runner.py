@@ -20,7 +20,7 @@ from cellscan.pipeline.artefacts import (
     stage_folder,
     write_json,
 )
-from cellscan.pipeline.dag import STAGES, Settings, Stage, StageCall, order
+from cellscan.pipeline.dag import STAGES, Settings, Stage, StageCall, order, required
 from cellscan.pipeline.errors import PipelineError
 
 log = logging.getLogger("cellscan")
@@ -163,10 +163,14 @@ def run_pipeline(
     Returns:
         Each stage's outcome, in the order run.
 
+    A stage that only an optional link brings in (calibrate, for merge) runs when its inputs are given
+    and is left out otherwise; the stages after it then read its folder if an earlier run left one.
+
     Raises:
         PipelineError: A stage needs an external input that ``sources`` lacks.
     """
-    names = order(target)
+    needed = required(target)
+    names = [n for n in order(target) if n in needed or all(s in sources for s in STAGES[n].sources)]
     for name in names:
         missing = [s for s in STAGES[name].sources if s not in sources]
         if missing:

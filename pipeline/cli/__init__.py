@@ -6,6 +6,7 @@ import logging
 
 import click
 
+from cellscan.pipeline.cli.calibrate import calibrate_command
 from cellscan.pipeline.cli.capture import capture_command
 from cellscan.pipeline.cli.demo import demo
 from cellscan.pipeline.cli.ingest import ingest
@@ -30,6 +31,7 @@ def cli(verbose: int, quiet: bool) -> None:
     Start with:
       cellscan inspect RECORDING        what is in a recording, and what ingest would use
       cellscan ingest RECORDING -o WS   frames, camera, joints and poses into WS/ingest/
+      cellscan calibrate CALREC -o WS   flange_T_camera from a recording of a plane into WS/calibrate/
       cellscan merge -o WS              merge the frames into WS/merge/cloud.ply with uncertainty
       cellscan report -o WS --reference PART.stl   deviation against the reference
       cellscan run RECORDING -o WS --reference PART.stl   ingest, merge and report
@@ -45,6 +47,7 @@ cli.add_command(inspect)
 cli.add_command(ingest)
 cli.add_command(demo)
 cli.add_command(capture_command)
+cli.add_command(calibrate_command)
 cli.add_command(merge_command)
 cli.add_command(report_command)
 cli.add_command(run_command)

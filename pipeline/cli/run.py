@@ -7,6 +7,8 @@ from typing import Any
 
 import click
 
+from cellscan.pipeline.cli.calibrate import calibrate_settings
+from cellscan.pipeline.cli.calibrate import show as show_calibration
 from cellscan.pipeline.cli.ingest import report as report_ingest
 from cellscan.pipeline.cli.ingest import settings_from
 from cellscan.pipeline.cli.options import (
@@ -19,7 +21,8 @@ from cellscan.pipeline.cli.options import (
 )
 from cellscan.pipeline.cli.report import reference_option, report_settings, show, with_report_options
 from cellscan.pipeline.config import load_config
-from cellscan.pipeline.runner import StageRun, run_pipeline
+from cellscan.pipeline.dag import NoSettings
+from cellscan.pipeline.runner import StageRun, run_pipeline, run_stage
 
 
 @click.command("run")
@@ -28,10 +31,21 @@ from cellscan.pipeline.runner import StageRun, run_pipeline
 @reference_option
 @config_option
 @with_report_options
+@click.option(
+    "--calibration",
+    type=click.Path(exists=True, path_type=Path),
+    help="A recording of a plane to calibrate from first, or a calibration workspace or hand_eye.parquet to reuse.",
+)
 @force_option
 @library_errors
 def run_command(
-    recording: Path, ws: Path, reference: Path | None, config: Path | None, force: bool, **opts: Any
+    recording: Path,
+    ws: Path,
+    reference: Path | None,
+    config: Path | None,
+    calibration: Path | None,
+    force: bool,
+    **opts: Any,
 ) -> None:
     """Run every stage from RECORDING to the report into WS, in dependency order.
 
@@ -40,13 +54,28 @@ def run_command(
     \b
     Example:
       cellscan run scan_a -o ws --reference part_a.stl --part-pose 1.1,0,0,0,0,0
+      cellscan run scan_a -o ws --reference part_a.stl --calibration calib.mcap
     """
     if reference is None:
         raise click.UsageError("--reference is required")
 
+    sources = {"recording": recording, "reference": reference}
+    if calibration is not None:
+        from cellscan.stages.calibrate import find_hand_eye
+
+        hand_eye = find_hand_eye(calibration)
+        if hand_eye is not None:
+            show_calibration(
+                run_stage(ws, "calibrate-import", NoSettings(), {"hand_eye": hand_eye}, force=force), ws
+            )
+        else:
+            sources["calibration"] = calibration
+
     def done(run: StageRun) -> None:
         if run.stage == "ingest":
             report_ingest(run, ws)
+        elif run.stage == "calibrate":
+            show_calibration(run, ws)
         elif run.stage == "report":
             show(run, ws)
         else:
@@ -55,8 +84,12 @@ def run_command(
     run_pipeline(
         ws,
         "report",
-        {"ingest": settings_from(load_config(config)), "report": report_settings(config, opts)},
-        {"recording": recording, "reference": reference},
+        {
+            "ingest": settings_from(load_config(config)),
+            "calibrate": calibrate_settings(config, {}),
+            "report": report_settings(config, opts),
+        },
+        sources,
         force=force,
         done=done,
     )

@@ -53,20 +53,26 @@ def read_camera(ingest_dir: Path) -> tuple[CameraIntrinsics, float]:
     return camera, float(row["depth_scale"])
 
 
-def read_poses(ingest_dir: Path) -> dict[int, np.ndarray]:
+def read_poses(ingest_dir: Path, flange_T_camera: np.ndarray | None = None) -> dict[int, np.ndarray]:
     """``base_T_camera`` by frame index from ``poses.parquet``.
+
+    Args:
+        ingest_dir: The ingest folder.
+        flange_T_camera: A hand-eye (a calibration's) to use instead of ingest's: the poses are then
+            ``base_T_flange . flange_T_camera``.
 
     Raises:
         MergeError: No pose has a camera transform (no joint states or no hand-eye).
     """
-    table = pq.read_table(ingest_dir / "poses.parquet", columns=["index", "base_T_camera"])
+    column = "base_T_camera" if flange_T_camera is None else "base_T_flange"
+    table = pq.read_table(ingest_dir / "poses.parquet", columns=["index", column])
     poses = {
         int(i): np.asarray(m, dtype=np.float64).reshape(4, 4)
-        for i, m in zip(
-            table.column("index").to_pylist(), table.column("base_T_camera").to_pylist(), strict=True
-        )
+        for i, m in zip(table.column("index").to_pylist(), table.column(column).to_pylist(), strict=True)
         if m is not None
     }
+    if flange_T_camera is not None:
+        poses = {i: pose @ flange_T_camera for i, pose in poses.items()}
     if not poses:
         raise MergeError(
             f"{ingest_dir / 'poses.parquet'}: no frame has a base_T_camera (the recording had no joint "
@@ -75,8 +81,16 @@ def read_poses(ingest_dir: Path) -> dict[int, np.ndarray]:
     return poses
 
 
-def ingest_frames(ingest_dir: Path, batch: int = 1) -> Iterator[PosedFrame]:
+def ingest_frames(
+    ingest_dir: Path,
+    batch: int = 1,
+    flange_T_camera: np.ndarray | None = None,
+    depth_scale_factor: float = 1.0,
+) -> Iterator[PosedFrame]:
     """Stream the posed frames of an ingest folder, ``batch`` frames decoded at a time.
+
+    ``flange_T_camera`` replaces ingest's hand-eye and ``depth_scale_factor`` multiplies its depth scale
+    (both from a calibration).
 
     One by default: a 16-frame batch (29 MB at 1280x720) is one allocation that Arrow's allocator
     gives back to the system when it is freed, and the next is faulted in anew, page by page; a
@@ -84,7 +98,8 @@ def ingest_frames(ingest_dir: Path, batch: int = 1) -> Iterator[PosedFrame]:
     of system time 16 at a time, 0.05 s one at a time.
     """
     _, scale = read_camera(ingest_dir)
-    poses = read_poses(ingest_dir)
+    scale *= depth_scale_factor
+    poses = read_poses(ingest_dir, flange_T_camera)
     frames = pq.ParquetFile(ingest_dir / "frames.parquet")
     # One thread: the merge's own threads have the cores; Arrow's pool only contends with them.
     for record_batch in frames.iter_batches(batch_size=batch, use_threads=False):

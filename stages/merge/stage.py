@@ -182,9 +182,16 @@ def _counted(frames: Iterable[PosedFrame], progress: Callable[[int], None] | Non
 
 
 def merge(
-    ingest_dir: Path, settings: MergeSettings, out_dir: Path, progress: Progress | None = None
+    ingest_dir: Path,
+    settings: MergeSettings,
+    out_dir: Path,
+    progress: Progress | None = None,
+    calibrate_dir: Path | None = None,
 ) -> MergeSummary:
     """Merge the frames of ``ingest_dir`` into ``out_dir/cloud.ply`` and ``out_dir/voxels.parquet``.
+
+    With ``calibrate_dir`` (a workspace's ``calibrate/``), its ``flange_T_camera`` replaces ingest's and
+    its depth scale, where it estimated one, corrects ingest's.
 
     Raises:
         MergeError: The ingest artefacts are missing, hold no posed frame, or nothing survives the
@@ -192,9 +199,10 @@ def merge(
     """
     camera, _ = read_camera(ingest_dir)
     total = pq.ParquetFile(ingest_dir / "frames.parquet").metadata.num_rows
+    hand_eye, factor, source = _calibration(ingest_dir, calibrate_dir)
     t0 = time.perf_counter()
     cloud = merge_frames(
-        ingest_frames(ingest_dir),
+        ingest_frames(ingest_dir, flange_T_camera=hand_eye, depth_scale_factor=factor),
         camera,
         settings,
         None if progress is None else lambda d: progress(d, total),
@@ -211,10 +219,30 @@ def merge(
     frames = int(cloud.counts.get("frames", 0))
     counts: dict[str, Any] = {**cloud.counts, "method": settings.method, "seconds_merge": round(seconds, 3)}
     counts["frames_per_second"] = round(frames / seconds, 1) if seconds > 0 else None
+    if calibrate_dir is not None:
+        counts["hand_eye_source"] = source
+        counts["flange_T_camera"] = None if hand_eye is None else hand_eye.reshape(-1).tolist()
+        counts["depth_scale_factor"] = factor
     summary = MergeSummary(counts=counts)
     if frames < total:
         summary.warnings.append(f"{total - frames} of {total} frames have no camera pose and were not merged")
     return summary
+
+
+def _calibration(ingest_dir: Path, calibrate_dir: Path | None) -> tuple[np.ndarray | None, float, str]:
+    """The hand-eye and depth-scale factor of a calibration folder, and where they came from."""
+    if calibrate_dir is None:
+        return None, 1.0, "ingest"
+    path = calibrate_dir / "hand_eye.parquet"
+    try:
+        row = pq.read_table(path, columns=["flange_T_camera", "depth_scale"]).to_pylist()[0]
+    except (OSError, KeyError, IndexError, pa.ArrowInvalid) as exc:
+        raise MergeError(
+            f"{path}: not a calibration's hand_eye.parquet ({exc}); rerun `cellscan calibrate`"
+        ) from exc
+    matrix = np.asarray(row["flange_T_camera"], dtype=np.float64).reshape(4, 4)
+    factor = float(row["depth_scale"]) if row.get("depth_scale") is not None else 1.0
+    return matrix, factor, f"calibrate ({path.parent.name}/{path.name})"
 
 
 def merge_follow(recording: Path, settings: FollowSettings, out_dir: Path) -> MergeSummary:

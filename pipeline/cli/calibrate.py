@@ -1,0 +1,191 @@
+"""``cellscan calibrate``: flange_T_camera from a recording of a plane into WS/calibrate/."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import click
+
+from cellscan.pipeline.cli.options import (
+    config_option,
+    echo,
+    force_option,
+    library_errors,
+    progress_bar,
+    warn,
+    workspace_option,
+)
+from cellscan.pipeline.errors import ConfigError
+
+
+def parse_plane(text: str) -> float | None:
+    """``auto`` -> None (found), ``z=0.30`` -> 0.30 (a known plane z = 0.30 m in the base frame).
+
+    Raises:
+        ConfigError: Anything else.
+    """
+    if text.strip().lower() == "auto":
+        return None
+    key, _, value = text.replace(" ", "").partition("=")
+    try:
+        if key.lower() != "z":
+            raise ValueError(key)
+        return float(value)
+    except ValueError as exc:
+        raise ConfigError(f"--plane: {text!r}; expected auto or z=HEIGHT in metres, such as z=0.30") from exc
+
+
+def calibrate_settings(config: Path | None, opts: dict[str, Any]) -> Any:
+    """Calibrate settings from the cell configuration and the command line."""
+    from cellscan.pipeline.cli.ingest import settings_from
+    from cellscan.pipeline.config import load_config, parse_transform
+    from cellscan.stages.calibrate import CalibrateSettings
+
+    settings = CalibrateSettings(ingest=settings_from(load_config(config)))
+    if opts.get("initial"):
+        settings = dataclasses.replace(settings, initial=parse_transform(opts["initial"], "--initial"))
+    solve = dataclasses.replace(
+        settings.solve,
+        depth_scale=opts.get("depth_scale") or "auto",
+        time_offset=opts.get("time_offset") or "auto",
+        joint_offsets=opts.get("joint_offsets") or "off",
+    )
+    return dataclasses.replace(settings, plane_z_m=parse_plane(opts.get("plane") or "auto"), solve=solve)
+
+
+def show(run: Any, ws: Path) -> None:
+    """Print what a calibrate run found."""
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    manifest = run.manifest
+    if run.skipped:
+        echo(f"calibrate: up to date in {ws / 'calibrate'} (use --force to rerun)")
+        return
+    for warning in manifest.get("warnings", []):
+        warn(warning)
+    for note in manifest.get("notes", []):
+        echo(f"note: {note}")
+    c = manifest["counts"]
+    matrix = np.asarray(c["flange_T_camera"]).reshape(4, 4)
+    rpy = np.degrees(Rotation.from_matrix(matrix[:3, :3]).as_euler("xyz"))
+    if "imported_from" in c:
+        echo(f"calibrate: hand-eye reused from {c['imported_from']} -> {ws / 'calibrate'}")
+        return
+    b = c["bound95"]
+    t95 = max(b[k] for k in ("tx", "ty", "tz")) * 1e3
+    r95 = np.degrees(max(b[k] for k in ("rx", "ry", "rz")))
+    echo(
+        f"calibrate: {c['views']} views ({c['stops']} stops), mean distance to the plane "
+        f"{c['objectives_mm']['initial']:.3f} -> {c['objectives_mm']['stage3']:.3f} mm, {manifest['seconds']:.1f} s"
+    )
+    x, y, z = matrix[:3, 3]
+    echo(
+        f"flange_T_camera: {x:.5f},{y:.5f},{z:.5f},{np.radians(rpy[0]):.6f},{np.radians(rpy[1]):.6f},"
+        f"{np.radians(rpy[2]):.6f} (95 % within {t95:.3f} mm and {r95:.4f} deg per axis)"
+    )
+    values = c["values"]
+    if "depth_scale" in values:
+        echo(f"depth scale: {1 + values['depth_scale']:.5f} (95 % +-{b['depth_scale']:.5f})")
+    if "time_offset" in values:
+        echo(f"time offset: {values['time_offset'] * 1e3:.2f} ms (95 % +-{b['time_offset'] * 1e3:.2f} ms)")
+    echo(f"report: {ws / 'calibrate' / 'calibration.html'}")
+
+
+def suggest(ws: Path, config: Path | None, opts: dict[str, Any]) -> None:
+    """Write the fewest-stops calibration trajectory to WS/calibrate/suggested_trajectory.parquet."""
+    import numpy as np
+
+    from cellscan.pipeline.config import parse_transform
+    from cellscan.recordings.models.robot import RobotModel
+    from cellscan.recordings.sim import scripted
+    from cellscan.recordings.sim.scan import d415_intrinsics
+    from cellscan.stages.calibrate.suggest import suggest_trajectory
+
+    hand_eye = (
+        np.asarray(parse_transform(opts["initial"], "--initial")).reshape(4, 4)
+        if opts.get("initial")
+        else scripted.DEFAULT_FLANGE_T_CAMERA
+    )
+    z = parse_plane(opts.get("plane") or "auto") or 0.0
+    x, y = (float(v) for v in (opts.get("centre") or "1.1,0").split(","))
+    stops, trajectory = suggest_trajectory(
+        RobotModel.builtin(), d415_intrinsics(848, 480), hand_eye, z, (x, y)
+    )
+    folder = ws / "calibrate"
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "suggested_trajectory.parquet"
+    trajectory.write(path)  # type: ignore[attr-defined]
+    echo(f"suggest: {len(stops)} stops make every direction observable:")
+    for stop in stops:
+        echo(f"  {stop.describe()}")
+    echo(f"trajectory: {path} (cellscan capture -o REC --trajectory {path})")
+
+
+@click.command("calibrate")
+@click.argument("recording", required=False, type=click.Path(exists=True, path_type=Path))
+@workspace_option
+@config_option
+@click.option(
+    "--initial", help="Initial flange_T_camera 'x,y,z,roll,pitch,yaw' (m, rad); default /tf_static."
+)
+@click.option(
+    "--plane", default="auto", show_default=True, help="auto (found) or z=HEIGHT (known, base frame, m)."
+)
+@click.option(
+    "--depth-scale",
+    type=click.Choice(["auto", "off"]),
+    default="auto",
+    show_default=True,
+    help="Estimate the depth scale when observable.",
+)
+@click.option(
+    "--time-offset",
+    type=click.Choice(["auto", "off"]),
+    default="auto",
+    show_default=True,
+    help="Estimate the camera-to-robot time offset when observable.",
+)
+@click.option(
+    "--joint-offsets",
+    type=click.Choice(["auto", "off"]),
+    default="off",
+    show_default=True,
+    help="Estimate the observable joint zero offsets.",
+)
+@click.option(
+    "--suggest", is_flag=True, help="Write a calibration trajectory that makes every direction observable."
+)
+@click.option(
+    "--centre", help="With --suggest: 'x,y' (m, base frame) of the point the stops look at (default 1.1,0)."
+)
+@force_option
+@library_errors
+def calibrate_command(
+    recording: Path | None, ws: Path, config: Path | None, force: bool, **opts: Any
+) -> None:
+    """Calibrate flange_T_camera from RECORDING (a plane seen from many poses) into WS/calibrate/.
+
+    Writes hand_eye.parquet (the transform, its covariance, the plane, depth scale, time offset,
+    observability), residuals.parquet and calibration.html. Refuses, and says which stops to add, when
+    the poses leave a direction undetermined. Merge then uses it in this workspace.
+
+    \b
+    Examples:
+      cellscan calibrate calib.mcap -o ws
+      cellscan calibrate calib.mcap -o ws --initial 0.035,0,0.06,0,0,-1.5708 --plane z=0
+      cellscan calibrate --suggest -o ws
+    """
+    from cellscan.pipeline.runner import run_stage
+
+    if opts["suggest"]:
+        suggest(ws, config, opts)
+        return
+    if recording is None:
+        raise click.UsageError("RECORDING is required (or --suggest)")
+    settings = calibrate_settings(config, opts)
+    with progress_bar("calibrate") as progress:
+        run = run_stage(ws, "calibrate", settings, {"calibration": recording}, force=force, progress=progress)
+    show(run, ws)
