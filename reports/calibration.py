@@ -16,7 +16,7 @@ import numpy as np
 
 from cellscan.reports.figures import colour_bar_svg, colours
 
-MAP_POINTS = 8000  # points per error map: enough to see each view's tilt, small enough to open fast
+MAP_POINTS = 3000  # points per error map: enough to see each view's tilt, small enough to open fast
 
 
 def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:

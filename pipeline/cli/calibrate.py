@@ -79,7 +79,8 @@ def show(run: Any, ws: Path) -> None:
     r95 = np.degrees(max(b[k] for k in ("rx", "ry", "rz")))
     echo(
         f"calibrate: {c['views']} views ({c['stops']} stops), mean distance to the plane "
-        f"{c['objectives_mm']['initial']:.3f} -> {c['objectives_mm']['stage3']:.3f} mm, {manifest['seconds']:.1f} s"
+        f"{c['objectives_mm']['initial']:.3f} -> {c['objectives_mm']['stage3']:.3f} mm, "
+        f"{manifest['seconds']:.1f} s"
     )
     x, y, z = matrix[:3, 3]
     echo(

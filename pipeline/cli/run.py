@@ -34,7 +34,8 @@ from cellscan.pipeline.runner import StageRun, run_pipeline, run_stage
 @click.option(
     "--calibration",
     type=click.Path(exists=True, path_type=Path),
-    help="A recording of a plane to calibrate from first, or a calibration workspace or hand_eye.parquet to reuse.",
+    help="A recording of a plane to calibrate from first, or a calibration workspace or its "
+    "hand_eye.parquet to reuse.",
 )
 @force_option
 @library_errors

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -62,8 +62,8 @@ class SimScanSpec:
             :data:`CALIBRATION_JOINT_NOISE_RAD` for calibration recordings, none for scans.
         depth_scale_bias: Replaces the depth model's scale bias. None: :data:`CALIBRATION_DEPTH_SCALE_BIAS`
             for calibration recordings, the depth model's own for scans.
-        true_flange_T_camera: For calibration recordings, the true hand-eye itself (overrides
-            ``hand_eye_error``); a scan of the same cell passes it as ``flange_T_camera``.
+        true_flange_T_camera: The true hand-eye itself (overrides ``hand_eye_error``);
+            ``flange_T_camera`` then goes to ``/tf_static`` only: a scan of a calibrated cell.
     """
 
     scene: str = "part_a"
@@ -104,11 +104,11 @@ error is told apart from the hand-eye's translation along the optical axis."""
 
 
 def true_hand_eye(spec: SimScanSpec) -> np.ndarray:
-    """The hand-eye the simulated cell really has (``flange_T_camera`` for scans)."""
-    if spec.kind != "calibration":
-        return spec.flange_T_camera
+    """The hand-eye the simulated cell really has (``flange_T_camera`` for scans unless given)."""
     if spec.true_flange_T_camera is not None:
         return spec.true_flange_T_camera
+    if spec.kind != "calibration":
+        return spec.flange_T_camera
     metres, radians = spec.hand_eye_error or CALIBRATION_HAND_EYE_ERROR
     rng = np.random.default_rng([spec.seed, 2])
     direction, axis = rng.normal(size=3), rng.normal(size=3)

@@ -86,7 +86,7 @@ class Joints:
     positions: Array
 
     def at(self, stamps_ns: npt.ArrayLike, offset_s: float = 0.0) -> Array:
-        """Joint positions interpolated linearly at robot-clock stamps plus an offset (clamped at the ends)."""
+        """Joint positions interpolated linearly at robot-clock stamps plus an offset (clamped at ends)."""
         # Differences in integer nanoseconds first: a stamp near 1.7e18 ns has 256 ns steps in float64.
         t = (np.asarray(stamps_ns, dtype=np.int64) - self.stamps_ns[0]).astype(np.float64) * 1e-9 + offset_s
         ts = (self.stamps_ns - self.stamps_ns[0]).astype(np.float64) * 1e-9
@@ -192,9 +192,9 @@ def read_views(
     frames = pq.read_table(ingest_dir / "frames.parquet")
     rows = [r for r in frames.to_pylist() if int(r["index"]) in base_T_flange]
     stamps = np.array([robot_stamps[int(r["index"])] for r in rows], dtype=np.int64)
-    speed = np.abs(joints.velocity(stamps)).max(axis=1) if len(rows) else np.zeros(0)
+    speed = np.abs(joints.velocity(stamps)).max(axis=1) if rows else np.zeros(0)
     still = speed < settings.still_rad_s
-    counts = {"frames": len(rows), "frames_still": int(still.sum()), "views_without_plane": 0}
+    counts: dict[str, int] = {"frames": len(rows), "frames_still": int(still.sum()), "views_without_plane": 0}
     groups: list[list[int]] = []
     for i in range(len(rows)):
         if not still[i]:
@@ -231,7 +231,7 @@ def read_views(
             k,
         )
         _keep(view, views, counts, settings)
-    for i in moving:
+    for i in moving.tolist():
         index = int(rows[i]["index"])
         depth = read_depth(rows[i]).astype(np.float64) * scale
         q = joints.at(stamps[i : i + 1])[0]

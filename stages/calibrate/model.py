@@ -32,13 +32,13 @@ NAMES: tuple[str, ...] = (*HAND_EYE, *PLANE, "depth_scale", "time_offset", *JOIN
 
 UNITS: dict[str, float] = {
     **dict.fromkeys(HAND_EYE[:3], 1e-3),
-    **dict.fromkeys(HAND_EYE[3:], np.radians(0.01)),
-    "plane_rx": np.radians(0.01),
-    "plane_ry": np.radians(0.01),
+    **dict.fromkeys(HAND_EYE[3:], float(np.radians(0.01))),
+    "plane_rx": float(np.radians(0.01)),
+    "plane_ry": float(np.radians(0.01)),
     "plane_d": 1e-3,
     "depth_scale": 1e-3,
     "time_offset": 1e-3,
-    **dict.fromkeys(JOINTS, np.radians(0.01)),
+    **dict.fromkeys(JOINTS, float(np.radians(0.01))),
 }
 """A unit step of each parameter that moves points by roughly a millimetre or a hundredth of a degree:
 the Jacobian's columns are scaled by them before its singular values are compared."""
@@ -59,11 +59,12 @@ LABELS: dict[str, str] = {
 }
 
 
-def hand_eye(initial: Array, xi: Sequence[float]) -> Array:
+def hand_eye(initial: Array, xi: npt.ArrayLike) -> Array:
     """``flange_T_camera`` for hand-eye parameters ``xi`` (tx, ty, tz m; rx, ry, rz rad)."""
+    values = np.asarray(xi, dtype=np.float64)
     delta = np.eye(4)
-    delta[:3, :3] = Rotation.from_rotvec(np.asarray(xi[3:6], dtype=np.float64)).as_matrix()
-    delta[:3, 3] = xi[:3]
+    delta[:3, :3] = Rotation.from_rotvec(values[3:6]).as_matrix()
+    delta[:3, 3] = values[:3]
     return np.asarray(initial @ delta, dtype=np.float64)
 
 
@@ -125,9 +126,10 @@ class Model:
         """Points per view."""
         return np.diff(self._slices).astype(np.float64)
 
-    def full(self, x: Sequence[float]) -> dict[str, float]:
+    def full(self, x: npt.ArrayLike) -> dict[str, float]:
         """All parameter values for a vector over :attr:`free`."""
-        return self.fixed | dict(zip(self.free, (float(v) for v in x), strict=True))
+        values = np.asarray(x, dtype=np.float64).reshape(-1)
+        return self.fixed | dict(zip(self.free, (float(v) for v in values), strict=True))
 
     def flange_poses(self, values: dict[str, float]) -> Array:
         """``base_T_flange`` of every view (time offset and joint offsets applied)."""
@@ -155,7 +157,7 @@ class Model:
         """The plane for parameter values."""
         return self.plane.moved(values["plane_rx"], values["plane_ry"], values["plane_d"])
 
-    def residuals(self, x: Sequence[float]) -> Array:
+    def residuals(self, x: npt.ArrayLike) -> Array:
         """Signed point-to-plane distances (m) of every point, views in order."""
         values = self.full(x)
         plane = self.plane_of(values)
@@ -165,7 +167,7 @@ class Model:
         """Per-view pieces of a residual vector."""
         return [r[a:b] for a, b in zip(self._slices[:-1], self._slices[1:], strict=True)]
 
-    def jacobian(self, x: Sequence[float]) -> Array:
+    def jacobian(self, x: npt.ArrayLike) -> Array:
         """Central-difference Jacobian of :meth:`residuals`, steps a hundredth of each parameter's unit."""
         x0 = np.asarray(x, dtype=np.float64)
         columns = []

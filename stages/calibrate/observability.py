@@ -10,7 +10,7 @@ fit is the noise, and whose Jacobian is the reduced point Jacobian.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,13 +27,13 @@ at all (exact degeneracy: pure translations, tilts about one axis)."""
 
 LIMITS_95: dict[str, float] = {
     **dict.fromkeys(("tx", "ty", "tz"), 1.0e-3),
-    **dict.fromkeys(("rx", "ry", "rz"), np.radians(0.1)),
-    "plane_rx": np.radians(0.1),
-    "plane_ry": np.radians(0.1),
+    **dict.fromkeys(("rx", "ry", "rz"), float(np.radians(0.1))),
+    "plane_rx": float(np.radians(0.1)),
+    "plane_ry": float(np.radians(0.1)),
     "plane_d": 1.0e-3,
     "depth_scale": 2.0e-3,
     "time_offset": 2.0e-3,
-    **{f"joint_{j}": np.radians(0.01) for j in range(1, 7)},
+    **{f"joint_{j}": float(np.radians(0.01)) for j in range(1, 7)},
 }
 """Largest 95 % bound at which a parameter counts as determined: past it the hand-eye is refused and an
 extra parameter (depth scale, time offset, joint offsets) is not estimated."""
@@ -85,7 +85,9 @@ class Observability:
         }
 
 
-def reduce(model: Model, x: Sequence[float], jacobian: Array | None = None) -> tuple[Array, Array, Array]:
+def reduce(
+    model: Model, x: npt.ArrayLike, jacobian: Array | None = None
+) -> tuple[Array, Array, npt.NDArray[np.bool_]]:
     """Per view, the offset and two slopes of its residuals, their Jacobian, and whether it moved.
 
     Returns:
@@ -106,7 +108,7 @@ def reduce(model: Model, x: Sequence[float], jacobian: Array | None = None) -> t
         h = np.linalg.pinv(design)
         rho.append(h @ r[a:b])
         jac.append(h @ j[a:b])
-    moving = np.array([v.moving for v in model.views], dtype=bool)
+    moving: npt.NDArray[np.bool_] = np.array([v.moving for v in model.views], dtype=bool)
     return np.concatenate(rho), np.vstack(jac), moving
 
 
@@ -118,9 +120,9 @@ def view_bounds(model: Model) -> list[tuple[int, int]]:
 
 def observability(
     model: Model,
-    x: Sequence[float],
+    x: npt.ArrayLike,
     *,
-    noise: dict[str, Sequence[float]] | None = None,
+    noise: Mapping[str, Sequence[float]] | None = None,
     jacobian: Array | None = None,
 ) -> Observability:
     """Singular values, covariance and weak directions of ``model`` at ``x``.
@@ -156,16 +158,17 @@ def observability(
     relative = s / s[0] if len(s) and s[0] > 0 else s
     null = vt[relative < NULL_RATIO]
     info = white.T @ white
-    covariance = np.linalg.pinv(info, rcond=1e-12)
+    covariance: Array = np.asarray(np.linalg.pinv(info, rcond=1e-12), dtype=np.float64)
     sigma = np.sqrt(np.clip(np.diag(covariance), 0.0, None))
     t95 = float(stats.t.ppf(0.975, dof))
     weak: list[str] = []
-    sigmas, bounds = {}, {}
+    sigmas: dict[str, float] = {}
+    bounds: dict[str, float] = {}
     for k, name in enumerate(names):
         in_null = bool(len(null)) and float(np.max(np.abs(null[:, k]))) > 0.05
-        sd = np.inf if in_null else float(sigma[k])
-        sigmas[name], bounds[name] = sd, sd * t95
-        if in_null or sd * t95 > LIMITS_95[name]:
+        one = float("inf") if in_null else float(sigma[k])
+        sigmas[name], bounds[name] = one, one * t95
+        if in_null or one * t95 > LIMITS_95[name]:
             weak.append(name)
     if null.size:
         covariance = covariance.copy()

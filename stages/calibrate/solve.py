@@ -11,10 +11,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
-
 import dataclasses
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
@@ -112,7 +111,8 @@ def stage1(model: Model, settings: SolveSettings) -> tuple[Array, int]:
     best = starts[scored[0][1]]
     value = scored[0][0]
     step = bounds / 4
-    while np.any(step > np.array([2e-4] * 3 + [np.radians(0.02)] * 3)):
+    # Coarse is enough: stage 2 refines continuously from here.
+    while np.any(step > np.array([5e-4] * 3 + [np.radians(0.05)] * 3)):
         moved = False
         for k in range(6):
             for sign in (1.0, -1.0):
@@ -239,7 +239,11 @@ def _thinned(model: Model, total: int) -> Model:
 
 
 def _choose(
-    model: Model, x: Array, plane_free: Sequence[str], extras: Sequence[str], noise: dict[str, list[float]]
+    model: Model,
+    x: Array,
+    plane_free: Sequence[str],
+    extras: Sequence[str],
+    noise: Mapping[str, Sequence[float]],
 ) -> tuple[tuple[str, ...], dict[str, str]]:
     """The extras to estimate: each one only if, added, it and all before it stay determined.
 

@@ -31,7 +31,7 @@ from cellscan.reports.calibration import render_calibration
 from cellscan.stages.calibrate.clouds import CloudSettings, Joints, View, read_joints, read_views
 from cellscan.stages.calibrate.errors import CalibrateError, UnobservableError
 from cellscan.stages.calibrate.model import HAND_EYE, LABELS, NAMES, Model, Plane, hand_eye
-from cellscan.stages.calibrate.observability import LIMITS_95, Observability
+from cellscan.stages.calibrate.observability import LIMITS_95
 from cellscan.stages.calibrate.solve import Solution, SolveSettings, solve
 from cellscan.stages.calibrate.suggest import choose_stops
 from cellscan.stages.ingest import IngestSettings, ingest
@@ -135,15 +135,19 @@ def read_inputs(recording: Path, settings: CalibrateSettings, progress: Progress
             z = settings.plane_z_m
             clouds = dataclasses.replace(clouds, box_min=(-1e9, -1e9, z - 0.05), box_max=(1e9, 1e9, z + 0.05))
         views, counts = read_views(folder, camera, scale, joints, flanges, stamps, initial, clouds)
-    counts = {**counts, "ingest": {k: summary.counts[k] for k in ("frames", "poses", "hand_eye_source")}}
+    counts_all: dict[str, Any] = {
+        **counts,
+        "ingest": {k: summary.counts[k] for k in ("frames", "poses", "hand_eye_source")},
+    }
     robot = _robot_model(recording, settings.ingest)
     if not views:
         raise CalibrateError(
             f"{recording}: no view of a plane within {clouds.min_range_m:.2f}-{clouds.max_range_m:.2f} m in "
-            f"{counts['frames']} frames; record the table from {clouds.min_range_m:.2f}-{clouds.max_range_m:.2f} m "
+            f"{counts_all['frames']} frames; record the table from "
+            f"{clouds.min_range_m:.2f}-{clouds.max_range_m:.2f} m "
             f"at {MIN_VIEWS + 5} or more stops tilted 20-30 deg about two camera axes"
         )
-    return Inputs(views, robot, joints, camera, initial, counts)
+    return Inputs(views, robot, joints, camera, initial, counts_all)
 
 
 def _read_camera(folder: Path) -> tuple[CameraIntrinsics, float]:
@@ -178,8 +182,9 @@ def check_views(recording: Path, inputs: Inputs) -> None:
     stops = [v for v in views if not v.moving]
     if len(views) < MIN_VIEWS:
         raise CalibrateError(
-            f"{recording}: {len(views)} view(s) of the plane ({len(stops)} stops); calibration needs at least "
-            f"{MIN_VIEWS + 5}: add {MIN_VIEWS + 5 - len(views)} or more stops tilted 20-30 deg about two camera axes"
+            f"{recording}: {len(views)} view(s) of the plane ({len(stops)} stops); calibration needs at "
+            f"least {MIN_VIEWS + 5}: add {MIN_VIEWS + 5 - len(views)} or more stops tilted 20-30 deg about "
+            "two camera axes"
         )
     poses = inputs.robot.fk(np.array([v.q for v in views])) @ inputs.initial
     axes = poses[:, :3, 2]
@@ -189,7 +194,8 @@ def check_views(recording: Path, inputs: Inputs) -> None:
     moved = np.linalg.norm(poses[:, :3, 3] - poses[:, :3, 3].mean(axis=0), axis=1)
     if spread.max() < ALIKE_DEG and moved.max() < ALIKE_M:
         raise CalibrateError(
-            f"{recording}: all {len(views)} views see the plane from one pose (within {ALIKE_DEG:.0f} deg and "
+            f"{recording}: all {len(views)} views see the plane from one pose (within "
+            f"{ALIKE_DEG:.0f} deg and "
             f"{ALIKE_M * 1e3:.0f} mm); add 8 or more stops tilted 20-30 deg about the camera's x and y axes"
         )
 
@@ -216,7 +222,9 @@ def refuse_if_weak(recording: Path, inputs: Inputs, solution: Solution) -> None:
         inputs.robot, inputs.camera, flange_T_camera, plane, centre, inputs.views, inputs.joints
     )
     what = "; ".join(
-        f"{LABELS[n]} ({'not observable' if np.isinf(obs.bound95[n]) else f'95 % bound {_fmt(n, obs.bound95[n])}'})"
+        f"{LABELS[n]} (not observable)"
+        if np.isinf(obs.bound95[n])
+        else f"{LABELS[n]} (95 % bound {_fmt(n, obs.bound95[n])})"
         for n in weak
     )
     advice = (
@@ -226,7 +234,8 @@ def refuse_if_weak(recording: Path, inputs: Inputs, solution: Solution) -> None:
         else "add stops tilted 20-30 deg about both camera axes at two distances"
     )
     raise UnobservableError(
-        f"{recording}: no full calibration from these {len(inputs.views)} views: {what} not determined; {advice}"
+        f"{recording}: no full calibration from these {len(inputs.views)} views: {what} not determined; "
+        f"{advice}"
     )
 
 
@@ -276,7 +285,7 @@ def calibrate(
         **inputs.counts,
         "views": len(inputs.views),
         "stops": sum(not v.moving for v in inputs.views),
-        "points": int(len(solution.residuals)),
+        "points": len(solution.residuals),
         "objectives_mm": {k: round(v * 1e3, 6) for k, v in solution.objectives.items()},
         "estimated": list(solution.free),
         "not_estimated": solution.not_estimated,
@@ -332,7 +341,7 @@ def write_hand_eye(path: Path, inputs: Inputs, solution: Solution, flange_T_came
         "observability_final": json.dumps(_finite(obs.to_dict()), sort_keys=True),
         "not_estimated": json.dumps(solution.not_estimated, sort_keys=True),
         "views": len(inputs.views),
-        "points": int(len(solution.residuals)),
+        "points": len(solution.residuals),
         **_error_budget(solution, model),
     }
     pq.write_table(pa.Table.from_pylist([row]), path, compression="zstd")
@@ -413,12 +422,15 @@ def _html(path: Path, inputs: Inputs, solution: Solution, flange_T_camera: Array
     x, y, z, roll, pitch, yaw = _xyzrpy(flange_T_camera)
     budget = _error_budget(solution, model)
     summary = {
-        "flange_T_camera": f"x {x * 1e3:.3f} mm, y {y * 1e3:.3f} mm, z {z * 1e3:.3f} mm, roll {np.degrees(roll):.4f}, pitch {np.degrees(pitch):.4f}, yaw {np.degrees(yaw):.4f} deg",
-        "views": f"{len(inputs.views)} ({sum(not v.moving for v in inputs.views)} stops), {len(solution.residuals)} points",
+        "flange_T_camera": f"x {x * 1e3:.3f} mm, y {y * 1e3:.3f} mm, z {z * 1e3:.3f} mm, "
+        f"roll {np.degrees(roll):.4f}, pitch {np.degrees(pitch):.4f}, yaw {np.degrees(yaw):.4f} deg",
+        "views": f"{len(inputs.views)} ({sum(not v.moving for v in inputs.views)} stops), "
+        f"{len(solution.residuals)} points",
         "mean distance to the plane": ", ".join(
             f"{k} {v * 1e3:.4f} mm" for k, v in solution.objectives.items()
         ),
-        "per-view offset RMS (omega)": f"before {budget['omega_before_m'] * 1e3:.3f} mm, after {budget['omega_after_m'] * 1e3:.4f} mm",
+        "per-view offset RMS (omega)": f"before {budget['omega_before_m'] * 1e3:.3f} mm, "
+        f"after {budget['omega_after_m'] * 1e3:.4f} mm",
     }
     split_before = model.split(solution.initial_residuals)
     split_after = model.split(solution.residuals)

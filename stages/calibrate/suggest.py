@@ -43,7 +43,10 @@ class Stop:
 
     def describe(self) -> str:
         """The stop in words."""
-        return f"tilted {self.about_x_deg:+.0f} deg about camera x and {self.about_y_deg:+.0f} deg about camera y at {self.standoff_m:.2f} m"
+        return (
+            f"tilted {self.about_x_deg:+.0f} deg about camera x and {self.about_y_deg:+.0f} deg about "
+            f"camera y at {self.standoff_m:.2f} m"
+        )
 
 
 def predicted_view(
