@@ -18,8 +18,8 @@ from cellscan.stages.report import ReportSettings
 
 
 def test_a_run_to_the_report_goes_through_ingest_and_merge_in_order() -> None:
-    assert order("report") == ["ingest", "merge", "report"]
-    assert order("merge") == ["ingest", "merge"]
+    assert order("report") == ["ingest", "calibrate", "merge", "report"]
+    assert order("merge") == ["ingest", "calibrate", "merge"]
     assert order("ingest") == ["ingest"]
 
 
@@ -38,7 +38,7 @@ def test_a_new_stage_is_one_entry_in_the_table() -> None:
 
 
 def test_unknown_stages_and_cycles_are_errors() -> None:
-    with pytest.raises(PipelineError, match=r"unknown stage 'nope'; expected one of ingest, merge"):
+    with pytest.raises(PipelineError, match=r"unknown stage 'nope'; expected one of ingest, calibrate, calibrate-import, merge"):
         order("nope")
     table = dict(STAGES)
     table["ingest"] = dataclasses.replace(STAGES["ingest"], upstream=("report",))
