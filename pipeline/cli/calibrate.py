@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 
@@ -13,11 +13,15 @@ from cellscan.pipeline.cli.options import (
     echo,
     force_option,
     library_errors,
+    print_result,
     progress_bar,
-    warn,
     workspace_option,
 )
+from cellscan.pipeline.cli.types import TRANSFORM, FloatVector
 from cellscan.pipeline.errors import ConfigError
+
+if TYPE_CHECKING:
+    from cellscan.pipeline.runner import StageRun
 
 
 def parse_plane(text: str) -> float | None:
@@ -40,12 +44,12 @@ def parse_plane(text: str) -> float | None:
 def calibrate_settings(config: Path | None, opts: dict[str, Any]) -> Any:
     """Calibrate settings from the cell configuration and the command line."""
     from cellscan.pipeline.cli.ingest import settings_from
-    from cellscan.pipeline.config import load_config, parse_transform
+    from cellscan.pipeline.config import load_config
     from cellscan.stages.calibrate import CalibrateSettings
 
     settings = CalibrateSettings(ingest=settings_from(load_config(config)))
     if opts.get("initial"):
-        settings = dataclasses.replace(settings, initial=parse_transform(opts["initial"], "--initial"))
+        settings = dataclasses.replace(settings, initial=tuple(opts["initial"]))
     solve = dataclasses.replace(
         settings.solve,
         depth_scale=opts.get("depth_scale") or "auto",
@@ -55,63 +59,56 @@ def calibrate_settings(config: Path | None, opts: dict[str, Any]) -> Any:
     return dataclasses.replace(settings, plane_z_m=parse_plane(opts.get("plane") or "auto"), solve=solve)
 
 
-def show(run: Any, ws: Path) -> None:
-    """Print what a calibrate run found."""
+def print_calibrate(run: StageRun, ws: Path) -> None:
+    """Print what a calibrate run found (or which calibration it reused)."""
     import numpy as np
     from scipy.spatial.transform import Rotation
 
-    manifest = run.manifest
-    if run.skipped:
-        echo(f"calibrate: up to date in {ws / 'calibrate'} (use --force to rerun)")
-        return
-    for warning in manifest.get("warnings", []):
-        warn(warning)
-    for note in manifest.get("notes", []):
-        echo(f"note: {note}")
-    c = manifest["counts"]
-    matrix = np.asarray(c["flange_T_camera"]).reshape(4, 4)
-    rpy = np.degrees(Rotation.from_matrix(matrix[:3, :3]).as_euler("xyz"))
+    c = run.manifest["counts"]
+    folder = ws / "calibrate"
     if "imported_from" in c:
-        echo(f"calibrate: hand-eye reused from {c['imported_from']} -> {ws / 'calibrate'}")
+        print_result(run, f"hand-eye reused from {c['imported_from']}", folder)
         return
+    matrix = np.asarray(c["flange_T_camera"]).reshape(4, 4)
+    x, y, z = matrix[:3, 3]
+    roll, pitch, yaw = Rotation.from_matrix(matrix[:3, :3]).as_euler("xyz")
     b = c["bound95"]
     t95 = max(b[k] for k in ("tx", "ty", "tz")) * 1e3
     r95 = np.degrees(max(b[k] for k in ("rx", "ry", "rz")))
-    echo(
-        f"calibrate: {c['views']} views ({c['stops']} stops), mean distance to the plane "
-        f"{c['objectives_mm']['initial']:.3f} -> {c['objectives_mm']['stage3']:.3f} mm, "
-        f"{manifest['seconds']:.1f} s"
-    )
-    x, y, z = matrix[:3, 3]
-    echo(
-        f"flange_T_camera: {x:.5f},{y:.5f},{z:.5f},{np.radians(rpy[0]):.6f},{np.radians(rpy[1]):.6f},"
-        f"{np.radians(rpy[2]):.6f} (95 % within {t95:.3f} mm and {r95:.4f} deg per axis)"
-    )
+    more = [
+        f"flange_T_camera: {x:.5f},{y:.5f},{z:.5f},{roll:.6f},{pitch:.6f},{yaw:.6f} "
+        f"(95 % within {t95:.3f} mm and {r95:.4f} deg per axis)"
+    ]
     values = c["values"]
     if "depth_scale" in values:
-        echo(f"depth scale: {1 + values['depth_scale']:.5f} (95 % +-{b['depth_scale']:.5f})")
+        more.append(f"depth scale: {1 + values['depth_scale']:.5f} (95 % +-{b['depth_scale']:.5f})")
     if "time_offset" in values:
-        echo(f"time offset: {values['time_offset'] * 1e3:.2f} ms (95 % +-{b['time_offset'] * 1e3:.2f} ms)")
-    echo(f"report: {ws / 'calibrate' / 'calibration.html'}")
+        more.append(
+            f"time offset: {values['time_offset'] * 1e3:.2f} ms (95 % +-{b['time_offset'] * 1e3:.2f} ms)"
+        )
+    more.append(f"report: {folder / 'calibration.html'}")
+    wrote = (
+        f"{c['views']} views ({c['stops']} stops), mean distance to the plane "
+        f"{c['objectives_mm']['initial']:.3f} -> {c['objectives_mm']['stage3']:.3f} mm, "
+        f"{run.manifest['seconds']:.1f} s"
+    )
+    print_result(run, wrote, folder, *more)
 
 
 def suggest(ws: Path, config: Path | None, opts: dict[str, Any]) -> None:
     """Write the fewest-stops calibration trajectory to WS/calibrate/suggested_trajectory.parquet."""
     import numpy as np
 
-    from cellscan.pipeline.config import parse_transform
     from cellscan.recordings.models.robot import RobotModel
     from cellscan.recordings.sim import scripted
     from cellscan.recordings.sim.scan import d415_intrinsics
     from cellscan.stages.calibrate.suggest import suggest_trajectory
 
     hand_eye = (
-        np.asarray(parse_transform(opts["initial"], "--initial")).reshape(4, 4)
-        if opts.get("initial")
-        else scripted.DEFAULT_FLANGE_T_CAMERA
+        np.asarray(opts["initial"]).reshape(4, 4) if opts.get("initial") else scripted.DEFAULT_FLANGE_T_CAMERA
     )
     z = parse_plane(opts.get("plane") or "auto") or 0.0
-    x, y = (float(v) for v in (opts.get("centre") or "1.1,0").split(","))
+    x, y = opts.get("centre") or (1.1, 0.0)
     stops, trajectory = suggest_trajectory(
         RobotModel.builtin(), d415_intrinsics(848, 480), hand_eye, z, (x, y)
     )
@@ -130,7 +127,9 @@ def suggest(ws: Path, config: Path | None, opts: dict[str, Any]) -> None:
 @workspace_option
 @config_option
 @click.option(
-    "--initial", help="Initial flange_T_camera 'x,y,z,roll,pitch,yaw' (m, rad); default /tf_static."
+    "--initial",
+    type=TRANSFORM,
+    help="Initial flange_T_camera 'x,y,z,roll,pitch,yaw' (m, rad); default /tf_static.",
 )
 @click.option(
     "--plane", default="auto", show_default=True, help="auto (found) or z=HEIGHT (known, base frame, m)."
@@ -160,7 +159,9 @@ def suggest(ws: Path, config: Path | None, opts: dict[str, Any]) -> None:
     "--suggest", is_flag=True, help="Write a calibration trajectory that makes every direction observable."
 )
 @click.option(
-    "--centre", help="With --suggest: 'x,y' (m, base frame) of the point the stops look at (default 1.1,0)."
+    "--centre",
+    type=FloatVector(2, "m"),
+    help="With --suggest: 'x,y' (m, base frame) of the point the stops look at (default 1.1,0).",
 )
 @force_option
 @library_errors
@@ -189,4 +190,4 @@ def calibrate_command(
     settings = calibrate_settings(config, opts)
     with progress_bar("calibrate") as progress:
         run = run_stage(ws, "calibrate", settings, {"calibration": recording}, force=force, progress=progress)
-    show(run, ws)
+    print_calibrate(run, ws)

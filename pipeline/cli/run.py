@@ -7,22 +7,17 @@ from typing import Any
 
 import click
 
-from cellscan.pipeline.cli.calibrate import calibrate_settings
-from cellscan.pipeline.cli.calibrate import show as show_calibration
-from cellscan.pipeline.cli.ingest import report as report_ingest
-from cellscan.pipeline.cli.ingest import settings_from
+from cellscan.pipeline.cli.calibrate import calibrate_settings, print_calibrate
+from cellscan.pipeline.cli.ingest import print_ingest, settings_from
+from cellscan.pipeline.cli.merge import print_merge
 from cellscan.pipeline.cli.options import (
     config_option,
-    echo,
     force_option,
     library_errors,
     recording_argument,
     workspace_option,
 )
-from cellscan.pipeline.cli.report import reference_option, report_settings, show, with_report_options
-from cellscan.pipeline.config import load_config
-from cellscan.pipeline.dag import NoSettings
-from cellscan.pipeline.runner import StageRun, run_pipeline, run_stage
+from cellscan.pipeline.cli.report import print_report, reference_option, report_settings, with_report_options
 
 
 @click.command("run")
@@ -57,31 +52,28 @@ def run_command(
       cellscan run scan_a -o ws --reference part_a.stl --part-pose 1.1,0,0,0,0,0
       cellscan run scan_a -o ws --reference part_a.stl --calibration calib.mcap
     """
+    from cellscan.pipeline.config import load_config
+    from cellscan.pipeline.dag import NoSettings
+    from cellscan.pipeline.runner import run_pipeline, run_stage
+    from cellscan.stages.calibrate import find_hand_eye
+
     if reference is None:
         raise click.UsageError("--reference is required")
-
     sources = {"recording": recording, "reference": reference}
     if calibration is not None:
-        from cellscan.stages.calibrate import find_hand_eye
-
         hand_eye = find_hand_eye(calibration)
-        if hand_eye is not None:
-            show_calibration(
+        if hand_eye is None:
+            sources["calibration"] = calibration
+        else:
+            print_calibrate(
                 run_stage(ws, "calibrate-import", NoSettings(), {"hand_eye": hand_eye}, force=force), ws
             )
-        else:
-            sources["calibration"] = calibration
-
-    def done(run: StageRun) -> None:
-        if run.stage == "ingest":
-            report_ingest(run, ws)
-        elif run.stage == "calibrate":
-            show_calibration(run, ws)
-        elif run.stage == "report":
-            show(run, ws)
-        else:
-            echo(f"{run.stage}: {'up to date, skipped' if run.skipped else 'done'} -> {ws / run.stage}")
-
+    printers = {
+        "ingest": print_ingest,
+        "calibrate": print_calibrate,
+        "merge": print_merge,
+        "report": print_report,
+    }
     run_pipeline(
         ws,
         "report",
@@ -92,5 +84,5 @@ def run_command(
         },
         sources,
         force=force,
-        done=done,
+        done=lambda run: printers[run.stage](run, ws),
     )

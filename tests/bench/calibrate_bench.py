@@ -62,7 +62,8 @@ def svd_baseline(
     rng: np.random.Generator, flanges: list[np.ndarray], cameras: list[np.ndarray]
 ) -> np.ndarray:
     """Fiducials at known base positions, observed in the camera frame at each stop, solved by SVD."""
-    grid = [*np.array([[x, y, 0.0] for x in (-0.08, 0.0, 0.08) for y in (-0.05, 0.05)]), 1.1, 0.0, 0.0]
+    centre = np.array([1.1, 0.0, 0.0])
+    grid = np.array([[x, y, 0.0] for x in (-0.08, 0.0, 0.08) for y in (-0.05, 0.05)]) + centre
     known = grid + rng.normal(0.0, PROBE_SIGMA_M, grid.shape)
     seen, in_flange = [], []
     for base_T_flange, base_T_camera in zip(flanges, cameras, strict=True):

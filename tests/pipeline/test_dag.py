@@ -38,7 +38,10 @@ def test_a_new_stage_is_one_entry_in_the_table() -> None:
 
 
 def test_unknown_stages_and_cycles_are_errors() -> None:
-    with pytest.raises(PipelineError, match=r"unknown stage 'nope'; expected one of ingest, calibrate, calibrate-import, merge"):
+    with pytest.raises(
+        PipelineError,
+        match=r"unknown stage 'nope'; expected one of ingest, calibrate, calibrate-import, merge",
+    ):
         order("nope")
     table = dict(STAGES)
     table["ingest"] = dataclasses.replace(STAGES["ingest"], upstream=("report",))
