@@ -110,7 +110,19 @@ def test_truth_is_complete(tmp_path: Path) -> None:
 def test_calibration_scene_and_realtime_pace(tmp_path: Path) -> None:
     recording = sim(tmp_path, "calib", "--scene", "table", "--kind", "calibration", "--pace", "realtime")
     frames, poses = ingested(recording, tmp_path)
-    assert len(frames) == 8 and np.abs(poses - read_truth_poses(recording)[1]).max() < 1e-9
+    assert len(frames) == 8
+    # /tf_static holds the nominal hand-eye, the truth one 10 mm and 3 degrees from it; the reported
+    # joints carry the robot's repeatability noise, so the poses agree to a fraction of a millimetre.
+    info = json.loads((truth_dir(recording) / "truth.json").read_text())
+    nominal = np.array(info["nominal_flange_T_camera"]).reshape(4, 4)
+    true_x = np.array(info["flange_T_camera"]).reshape(4, 4)
+    error = np.linalg.inv(nominal) @ true_x
+    assert np.linalg.norm(error[:3, 3]) == pytest.approx(0.010)
+    assert np.degrees(np.arccos((np.trace(error[:3, :3]) - 1) / 2)) == pytest.approx(3.0)
+    truth = read_truth_poses(recording)[1]
+    recovered = poses @ np.linalg.inv(nominal) @ true_x
+    assert np.abs(recovered[:, :3, 3] - truth[:, :3, 3]).max() < 5e-4
+    assert info["joint_noise_rad"] == 5e-5 and info["noise"]["depth_scale_bias"] == 0.003
 
 
 @pytest.mark.parametrize("name", SCENES)
