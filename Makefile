@@ -94,7 +94,7 @@ bench: setup
 	$(BIN)/python -m tests.bench.ingest_bench --out tests/bench/results/ingest.json
 	$(BIN)/python -m tests.bench.capture_bench --out tests/bench/results/capture.json
 	$(BIN)/python -m tests.bench.merge_bench --out tests/bench/results/merge.json
-	$(BIN)/python -m tests.bench.calibrate_bench --out tests/bench/results/calibrate.json
+	$(BIN)/python -m tests.bench.calibrate_bench --out tests/bench/results/calibrate.json --resolution 424x240 --scan-frames 120
 	$(BIN)/python -m tests.bench.weights_mc > tests/bench/results/weights_mc.txt
 
 ## golden: regenerate tests/golden/ from tests/data/ (review the diff before committing)
