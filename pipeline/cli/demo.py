@@ -8,6 +8,7 @@ from pathlib import Path
 import click
 
 from cellscan.pipeline.cli.options import echo, library_errors, workspace_option
+from cellscan.pipeline.cli.report import coverage_text
 from cellscan.pipeline.cli.types import RESOLUTION
 from cellscan.recordings.sim.choices import PRESETS, SCENES, PresetName
 
@@ -65,6 +66,7 @@ def demo_command(
         f"report:    against {scene} ({'PASS' if summary['pass'] else 'FAIL'} "
         f"at ±{summary['tolerance_mm']:.1f} mm): "
         f"mean {summary['mean_mm']:+.3f} mm, p95 {summary['p95_mm']:.3f} mm over {summary['points']} points "
-        f"({summary['no_data']} no data: the table)"
+        f"({summary['background']['removed']} background: the table; {summary['no_data']} no data), "
+        f"{coverage_text(summary)}"
     )
     echo(f"open:      {(ws / 'report' / 'report.html').resolve()}")
