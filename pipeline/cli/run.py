@@ -7,6 +7,7 @@ from typing import Any
 
 import click
 
+from cellscan.pipeline.cli.calibrate import calibrate_settings, print_calibrate
 from cellscan.pipeline.cli.ingest import print_ingest, settings_from
 from cellscan.pipeline.cli.merge import print_merge
 from cellscan.pipeline.cli.options import (
@@ -25,10 +26,22 @@ from cellscan.pipeline.cli.report import print_report, reference_option, report_
 @reference_option
 @config_option
 @with_report_options
+@click.option(
+    "--calibration",
+    type=click.Path(exists=True, path_type=Path),
+    help="A recording of a plane to calibrate from first, or a calibration workspace or its "
+    "hand_eye.parquet to reuse.",
+)
 @force_option
 @library_errors
 def run_command(
-    recording: Path, ws: Path, reference: Path | None, config: Path | None, force: bool, **opts: Any
+    recording: Path,
+    ws: Path,
+    reference: Path | None,
+    config: Path | None,
+    calibration: Path | None,
+    force: bool,
+    **opts: Any,
 ) -> None:
     """Run every stage from RECORDING to the report into WS, in dependency order.
 
@@ -37,18 +50,39 @@ def run_command(
     \b
     Example:
       cellscan run scan_a -o ws --reference part_a.stl --part-pose 1.1,0,0,0,0,0
+      cellscan run scan_a -o ws --reference part_a.stl --calibration calib.mcap
     """
     from cellscan.pipeline.config import load_config
-    from cellscan.pipeline.runner import run_pipeline
+    from cellscan.pipeline.dag import NoSettings
+    from cellscan.pipeline.runner import run_pipeline, run_stage
+    from cellscan.stages.calibrate import find_hand_eye
 
     if reference is None:
         raise click.UsageError("--reference is required")
-    printers = {"ingest": print_ingest, "merge": print_merge, "report": print_report}
+    sources = {"recording": recording, "reference": reference}
+    if calibration is not None:
+        hand_eye = find_hand_eye(calibration)
+        if hand_eye is None:
+            sources["calibration"] = calibration
+        else:
+            print_calibrate(
+                run_stage(ws, "calibrate-import", NoSettings(), {"hand_eye": hand_eye}, force=force), ws
+            )
+    printers = {
+        "ingest": print_ingest,
+        "calibrate": print_calibrate,
+        "merge": print_merge,
+        "report": print_report,
+    }
     run_pipeline(
         ws,
         "report",
-        {"ingest": settings_from(load_config(config)), "report": report_settings(config, opts)},
-        {"recording": recording, "reference": reference},
+        {
+            "ingest": settings_from(load_config(config)),
+            "calibrate": calibrate_settings(config, {}),
+            "report": report_settings(config, opts),
+        },
+        sources,
         force=force,
         done=lambda run: printers[run.stage](run, ws),
     )
