@@ -6,6 +6,8 @@ Not a test module: tests import these helpers and compare what ingest reads agai
 from __future__ import annotations
 
 import heapq
+import json
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -413,3 +415,62 @@ class EndToEnd:
     ws: Path
     args: list[str]
     output: str
+
+
+@dataclass
+class ArchiveTruth:
+    """What :func:`write_ir_archive` wrote: depth counts, row-major K and ``relative_T_tracking`` poses."""
+
+    path: Path
+    width: int
+    height: int
+    K: np.ndarray
+    frames: list[np.ndarray]
+    poses: list[np.ndarray]
+
+
+def ir_pose(index: int) -> np.ndarray:
+    """``base_link_T_camera`` looking down -z at a plane z = 0 from 0.38 m, shifted 5 mm per frame."""
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_euler("xyz", [math.pi, 0.0, 0.1 * index]).as_matrix()
+    out[:3, 3] = [1.0 + 0.005 * index, -0.2, 0.38]
+    return out
+
+
+def write_ir_archive(
+    path: Path, *, n_frames: int = 4, width: int = 64, height: int = 48, seed: int = 0
+) -> ArchiveTruth:
+    """Write an archive as ros-industrial/industrial_reconstruction's ``archiveData`` does.
+
+    ``depth/%06d.png`` through ``o3d.io.write_image`` of uint16 mm, ``color/%06d.jpg``, ``pose/%06d.pose``
+    as its ``write_pose`` prints it (4 rows of ``%.8f``), and ``camera_intrinsic.json`` as
+    ``save_intrinsic_as_json`` dumps it (column-major, indent 4). The depth is a plane 0.38 m away with a
+    few holes.
+    """
+    import open3d as o3d
+
+    rng = np.random.default_rng(seed)
+    fx = 6.0 * width  # 1 mm pixels at 0.38 m, so each 2 mm voxel gets points
+    K = np.array([[fx, 0.0, (width - 1) / 2], [0.0, fx, (height - 1) / 2], [0.0, 0.0, 1.0]])
+    for sub in ("depth", "color", "pose"):
+        (path / sub).mkdir(parents=True)
+    frames, poses = [], []
+    for s in range(n_frames):
+        depth = np.full((height, width), 380, dtype=np.uint16)
+        depth.reshape(-1)[rng.choice(width * height, size=5, replace=False)] = 0
+        color = np.zeros((height, width, 3), dtype=np.uint8)
+        pose = ir_pose(s)
+        o3d.io.write_image(path / "depth" / f"{s:06d}.png", o3d.geometry.Image(depth.data))
+        o3d.io.write_image(path / "color" / f"{s:06d}.jpg", o3d.geometry.Image(color.data))
+        with (path / "pose" / f"{s:06d}.pose").open("w") as f:
+            for row in pose:
+                f.write("{:.8f} {:.8f} {:.8f} {:.8f}\n".format(*row))
+        frames.append(depth)
+        poses.append(np.array([[float(f"{v:.8f}") for v in row] for row in pose]))
+    intrinsic = {
+        "width": width,
+        "height": height,
+        "intrinsic_matrix": [K[0, 0], 0, 0, 0, K[1, 1], 0, K[0, 2], K[1, 2], 1],
+    }
+    (path / "camera_intrinsic.json").write_text(json.dumps(intrinsic, indent=4))
+    return ArchiveTruth(path, width, height, K, frames, poses)

@@ -15,3 +15,7 @@ class RecordingFormatError(FormatsError):
 
 class RecordingContentError(FormatsError):
     """A recording opened but its content is not what ingest needs (missing topic, bad encoding, ...)."""
+
+
+class ArchiveFormatError(RecordingFormatError):
+    """An industrial_reconstruction archive is incomplete, or holds a file its writer would not write."""

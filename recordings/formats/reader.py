@@ -405,7 +405,8 @@ def open_recording(path: Path) -> Recording:
     recording's ``recovery`` then says what was read and what was lost.
 
     Args:
-        path: A ``.bag`` file, a ``.mcap`` file, or a ROS 2 bag folder (or a file inside one).
+        path: A ``.bag`` file, a ``.mcap`` file, a ROS 2 bag folder (or a file inside one), or an
+            industrial_reconstruction archive folder (:mod:`cellscan.recordings.formats.archive`).
 
     Returns:
         The open recording; close it (or use ``with``).
@@ -422,6 +423,10 @@ def open_recording(path: Path) -> Recording:
     if path.is_file() and path.suffix in (".db3", ".mcap") and _in_bag_folder(path):
         path = path.parent
     if path.is_dir():
+        from cellscan.recordings.formats.archive import ArchiveRecording, is_archive
+
+        if is_archive(path):
+            return ArchiveRecording(path)
         return _open_ros2_bag(path)
     with path.open("rb") as f:
         head = f.read(len(ROSBAG1_MAGIC))
