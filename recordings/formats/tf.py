@@ -11,11 +11,23 @@ from cellscan.recordings.formats.errors import RecordingContentError
 
 
 def transform_to_matrix(transform: Any) -> np.ndarray:
-    """Convert a ``geometry_msgs/Transform`` to a 4x4 homogeneous matrix."""
+    """Convert a ``geometry_msgs/Transform`` to a 4x4 homogeneous matrix.
+
+    Raises:
+        RecordingContentError: A non-finite number, or a zero quaternion (no rotation at all).
+    """
     t, q = transform.translation, transform.rotation
+    translation = np.array([t.x, t.y, t.z], dtype=np.float64)
+    quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
+    # scipy raises on a zero quaternion and silently turns NaN into a NaN rotation.
+    if not (np.isfinite(translation).all() and np.isfinite(quat).all() and np.linalg.norm(quat) > 1e-9):
+        raise RecordingContentError(
+            f"translation {translation.tolist()} and quaternion {quat.tolist()}; "
+            "expected finite numbers and a non-zero quaternion"
+        )
     out = np.eye(4)
-    out[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
-    out[:3, 3] = [t.x, t.y, t.z]
+    out[:3, :3] = Rotation.from_quat(quat).as_matrix()
+    out[:3, 3] = translation
     return out
 
 
@@ -33,13 +45,24 @@ class TransformTree:
 
     def __init__(self) -> None:
         self._parent: dict[str, tuple[str, np.ndarray]] = {}
+        self._bad: dict[str, str] = {}
 
     def add_message(self, msg: Any) -> None:
-        """Add every transform of a ``TFMessage``; a later transform of a child replaces an earlier."""
+        """Add every transform of a ``TFMessage``; a later transform of a child replaces an earlier.
+
+        A transform that is no rigid motion (non-finite, zero quaternion) is kept as an error, raised by
+        a :meth:`lookup` through it: a recording whose unused frames are broken still reads.
+        """
         for stamped in msg.transforms:
             parent = str(stamped.header.frame_id).lstrip("/")
             child = str(stamped.child_frame_id).lstrip("/")
-            self._parent[child] = (parent, transform_to_matrix(stamped.transform))
+            try:
+                self._parent[child] = (parent, transform_to_matrix(stamped.transform))
+            except RecordingContentError as exc:
+                self._parent[child] = (parent, np.eye(4))  # a placeholder: lookup raises instead
+                self._bad[child] = f"/tf_static: {parent} -> {child} has {exc}"
+            else:
+                self._bad.pop(child, None)
 
     @property
     def frames(self) -> set[str]:
@@ -62,11 +85,17 @@ class TransformTree:
         """Return ``parent_T_child``.
 
         Raises:
-            RecordingContentError: The frames are not connected.
+            RecordingContentError: The frames are not connected, or a transform between them is broken.
         """
         up_child = dict(self._to_root(child))  # frame -> frame_T_child
-        for frame, frame_T_parent in self._to_root(parent):
+        below_child = list(up_child)
+        up_parent = self._to_root(parent)
+        for i, (frame, frame_T_parent) in enumerate(up_parent):
             if frame in up_child:
+                # The links used are those of the frames below the common one on either side.
+                used = [f for f, _ in up_parent[:i]] + below_child[: below_child.index(frame)]
+                if broken := [f for f in used if f in self._bad]:
+                    raise RecordingContentError(self._bad[broken[0]])
                 return np.asarray(invert(frame_T_parent) @ up_child[frame], dtype=np.float64)
         raise RecordingContentError(
             f"/tf_static: no chain from {parent} to {child}; frames present: {', '.join(sorted(self.frames))}"

@@ -75,3 +75,38 @@ def test_message_conversion_round_trips() -> None:
     m = matrix([1.0, -2.0, 3.0], [0.3, -0.2, 0.1])
     np.testing.assert_allclose(transform_to_matrix(stamped("p", "c", m).transform), m, atol=1e-12)
     np.testing.assert_allclose(invert(m) @ m, np.eye(4), atol=1e-12)
+
+
+def broken(parent: str, child: str, quat: tuple[float, float, float, float], xyz: float = 0.0) -> Any:
+    transform = T["geometry_msgs/msg/Transform"](
+        translation=T["geometry_msgs/msg/Vector3"](x=xyz, y=0.0, z=0.0),
+        rotation=T["geometry_msgs/msg/Quaternion"](x=quat[0], y=quat[1], z=quat[2], w=quat[3]),
+    )
+    header = T["std_msgs/msg/Header"](
+        stamp=T["builtin_interfaces/msg/Time"](sec=0, nanosec=0), frame_id=parent
+    )
+    return T["geometry_msgs/msg/TransformStamped"](header=header, child_frame_id=child, transform=transform)
+
+
+@pytest.mark.parametrize(
+    ("quat", "xyz"),
+    [((0.0, 0.0, 0.0, 0.0), 0.0), ((np.nan, 0.0, 0.0, 1.0), 0.0), ((0.0, 0.0, 0.0, 1.0), np.inf)],
+)
+def test_a_broken_transform_is_refused_where_it_is_used(
+    quat: tuple[float, float, float, float], xyz: float
+) -> None:
+    """Found by the fuzz campaign: a zero quaternion raised scipy's ValueError, NaN gave a NaN hand-eye."""
+    with pytest.raises(RecordingContentError, match="expected finite numbers and a non-zero quaternion"):
+        transform_to_matrix(broken("tool0", "camera_link", quat, xyz).transform)
+    t = TransformTree()
+    message = [
+        broken("tool0", "camera_link", quat, xyz),
+        stamped("camera_link", "optical", C),
+        stamped("base", "tool0", A),
+    ]
+    t.add_message(T["tf2_msgs/msg/TFMessage"](transforms=message))
+    with pytest.raises(RecordingContentError, match=r"^/tf_static: tool0 -> camera_link has translation"):
+        t.lookup("tool0", "optical")
+    # Links off the path still read.
+    np.testing.assert_allclose(t.lookup("camera_link", "optical"), C, atol=1e-12)
+    np.testing.assert_allclose(t.lookup("base", "tool0"), A, atol=1e-12)
