@@ -243,6 +243,21 @@ class McapRecording(Recording):
         if summary is None:
             self._file.close()
             raise RecordingFormatError(f"{path}: MCAP file has no summary section; the file is truncated")
+        try:
+            self._read_summary(summary, counts, fmt)
+        except Exception as exc:
+            self._file.close()
+            if isinstance(exc, RecordingFormatError):
+                raise
+            # A damaged summary names schemas or channels that are not there, or holds text that is not.
+            raise RecordingFormatError(
+                f"{path}: cannot read the MCAP summary ({type(exc).__name__}: {one_line(exc)}); "
+                "the file is corrupt"
+            ) from exc
+
+    def _read_summary(self, summary: Any, counts: dict[str, int] | None, fmt: str | None) -> None:
+        """Take the channels, types, counts and span from the summary section."""
+        path = self.path
         self._channels = summary.channels
         schemas = summary.schemas
         self._types = {
