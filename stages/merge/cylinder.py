@@ -92,6 +92,8 @@ FRAMES_PER_CALL = 8  # 1280x720, 2 threads: 26.3 fps with 4, 28.5 with 8, 26.4 w
 # Cells of the neighbourhood table per normal radius: fine enough that the cells whose centres are
 # within the radius make a fair sphere.
 HOOD_CELLS_PER_RADIUS = 4
+MIN_VOXEL_M = 1e-5
+"""Voxel keys hold +-2^20 voxels per axis (kernels.BIAS): +-10 m at this size, the cell's reach and more."""
 
 
 @dataclass(frozen=True)
@@ -182,6 +184,18 @@ class CylinderSettings:
         for name in lengths:
             if not getattr(self, name) > 0:
                 raise MergeError(f"merge setting {name} is {getattr(self, name)}; expected a positive value")
+        if self.voxel_m < MIN_VOXEL_M:
+            raise MergeError(
+                f"merge setting voxel_m is {self.voxel_m}; expected at least {MIN_VOXEL_M:g} m "
+                "(voxel keys span 2^20 voxels each way)"
+            )
+        # Neighbourhoods and cylinders are counted in voxels, as int64 in the kernels.
+        for name in ("radius_m", "ray_radius_m", "free_space_m", "height_m", "normal_radius_m"):
+            if getattr(self, name) > k.BIAS * self.voxel_m:
+                raise MergeError(
+                    f"merge setting {name} is {getattr(self, name)} m; expected at most 2^20 voxels "
+                    f"of {self.voxel_m} m"
+                )
         if not 0 <= self.min_range_m < self.max_range_m:
             raise MergeError(
                 f"merge settings min_range_m {self.min_range_m} and max_range_m {self.max_range_m}; "

@@ -653,6 +653,12 @@ def test_cli_merge_runs_skips_and_needs_ingest(tmp_path: Path) -> None:
         ),
         ({"threads": 0}, "merge setting threads is 0; expected at least 1"),
         ({"omega_m": -1e-3}, "merge settings omega_m -0.001 and camera_sigma_m None; expected omega_m >= 0"),
+        # Found by the fuzz campaign: --voxel 1e-300 overflowed the kernels' int64 (a traceback).
+        ({"voxel_m": 1e-300}, r"merge setting voxel_m is 1e-300; expected at least 1e-05 m"),
+        (
+            {"normal_radius_m": 1e300},
+            r"merge setting normal_radius_m is 1e\+300 m; expected at most 2\^20 voxels",
+        ),
     ],
 )
 def test_settings_no_merge_can_run_with_are_refused(settings: dict[str, float], message: str) -> None:
