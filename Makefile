@@ -10,7 +10,7 @@ CONFIG_ARG := $(if $(CONFIG),--config $(CONFIG),)
 DEMO_WS ?= demo-ws
 MYPY_SHIM := .mypy_shim
 
-.PHONY: setup test test-fast lint format ingest inspect capture merge report scans scenes demo bench golden clean
+.PHONY: setup test test-fast fuzz lint format ingest inspect capture merge report scans scenes demo bench golden clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -28,6 +28,10 @@ test: setup lint
 ## test-fast: the suite without tests marked slow
 test-fast: setup
 	$(BIN)/pytest -q -m "not slow"
+
+## fuzz: the fuzz campaign (tests/fuzz) with many new examples each run; CI runs a few fixed ones
+fuzz: setup
+	HYPOTHESIS_PROFILE=fuzz $(BIN)/pytest -q tests/fuzz
 
 # mypy and import-linter cannot follow setuptools' package-dir mapping: they read the packages through a symlink farm.
 $(MYPY_SHIM)/cellscan:

@@ -7,10 +7,27 @@ from pathlib import Path
 
 import pytest
 from factory import EndToEnd
+from hypothesis import HealthCheck, settings
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "data" / "real"
 DATA = ROOT / "tests" / "data"
+
+# Property tests: "ci" (the default) runs few examples, the same ones each time; "fuzz" (`make fuzz`)
+# runs many, new ones each run. Tests that set max_examples themselves keep their number.
+settings.register_profile(
+    "ci",
+    max_examples=25,
+    deadline=None,
+    derandomize=True,
+    database=None,
+    print_blob=True,
+    suppress_health_check=[HealthCheck.too_slow],
+)
+settings.register_profile(
+    "fuzz", max_examples=2000, deadline=None, print_blob=True, suppress_health_check=[HealthCheck.too_slow]
+)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
 @pytest.fixture(scope="session")
