@@ -204,16 +204,18 @@ class RosbagsRecording(Recording):
 
 
 def typestore_from_schemas(
-    schemas: Iterable[tuple[str, str, str]], source: Path, base: Stores = Stores.EMPTY
+    schemas: Iterable[tuple[str, str, str | bytes]], source: Path, base: Stores = Stores.EMPTY
 ) -> Typestore:
     """Build a typestore from the (name, encoding, text) schemas a recording carries.
 
     Types already in ``base`` keep its definition: a schema's copy of a core type may differ in
-    detail (distribution) without changing the wire format of the fields ingest reads.
+    detail (distribution) without changing the wire format of the fields ingest reads. Text given as
+    bytes (an MCAP schema's data) must be UTF-8.
     """
     store = get_typestore(base)
-    for name, encoding, text in schemas:
+    for name, encoding, raw in schemas:
         try:
+            text = raw.decode() if isinstance(raw, bytes) else raw
             if encoding in ("ros2msg", "ros1msg", "msg"):
                 types = get_types_from_msg(text, normalize_msgtype(name))
             elif encoding in ("ros2idl", "idl"):
@@ -272,9 +274,7 @@ class McapRecording(Recording):
             cid: normalize_msgtype(schemas[ch.schema_id].name) for cid, ch in self._channels.items()
         }
         encodings = {ch.message_encoding for ch in self._channels.values()}
-        self._store = typestore_from_schemas(
-            ((s.name, s.encoding, s.data.decode()) for s in schemas.values()), path
-        )
+        self._store = typestore_from_schemas(((s.name, s.encoding, s.data) for s in schemas.values()), path)
         stats = summary.statistics
         listed: dict[str, int] = dict.fromkeys((ch.topic for ch in self._channels.values()), 0)
         if counts is not None:

@@ -160,7 +160,7 @@ class McapRecovery(_ScannedRecording):
             schemas, scan, encodings = self._scan_file()
             self._channel_encoding = encodings
             self._store = typestore_from_schemas(
-                ((s.name, s.encoding, s.data.decode()) for s in schemas.values()), path
+                ((s.name, s.encoding, s.data) for s in schemas.values()), path
             )
             names = {"cdr": "ROS 2 CDR", "ros1": "ROS 1"}
             labels = ", ".join(sorted({names.get(e, e) for e in encodings.values()})) or "empty"

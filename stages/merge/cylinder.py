@@ -65,7 +65,7 @@ from cellscan.stages.merge import kernels as k
 from cellscan.stages.merge import layout
 from cellscan.stages.merge.choices import Gate, Neighbours
 from cellscan.stages.merge.errors import MergeError
-from cellscan.stages.merge.keys import unpack_keys
+from cellscan.stages.merge.keys import BIAS, unpack_keys
 from cellscan.stages.merge.source import PosedFrame
 
 # The kernels' array layouts (``layout``): pending and neighbourhood sums, accumulators, gate rows.
@@ -101,7 +101,7 @@ FRAMES_PER_CALL = 8  # the fastest of 4, 8 and 16 frames on the speed bench
 # within the radius make a fair sphere.
 HOOD_CELLS_PER_RADIUS = 4
 MIN_VOXEL_M = 1e-5
-"""Voxel keys hold +-2^20 voxels per axis (kernels.BIAS): +-10 m at this size, the cell's reach and more."""
+"""Voxel keys hold +-2^20 voxels per axis (keys.BIAS): +-10 m at this size, the cell's reach and more."""
 
 
 @dataclass(frozen=True)
@@ -200,7 +200,7 @@ class CylinderSettings:
             )
         # Neighbourhoods and cylinders are counted in voxels, as int64 in the kernels.
         for name in ("radius_m", "ray_radius_m", "free_space_m", "height_m", "normal_radius_m"):
-            if getattr(self, name) > k.BIAS * self.voxel_m:
+            if getattr(self, name) > BIAS * self.voxel_m:
                 raise MergeError(
                     f"merge setting {name} is {getattr(self, name)} m; expected at most 2^20 voxels "
                     f"of {self.voxel_m} m"

@@ -19,6 +19,6 @@ def test_an_mcap_schema_that_is_not_utf8_is_a_format_error(tmp_path: Path) -> No
     assert b"Header header" in data
     path.write_bytes(data.replace(b"Header header", b"Header h\xe9ader"))
     with pytest.raises(
-        RecordingFormatError, match=r"scan.mcap: cannot read the MCAP summary \(UnicodeDecodeError"
+        RecordingFormatError, match=r"scan.mcap: cannot parse the message definition of .*utf-8"
     ):
         open_recording(path)
