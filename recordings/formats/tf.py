@@ -19,14 +19,16 @@ def transform_to_matrix(transform: Any) -> np.ndarray:
     t, q = transform.translation, transform.rotation
     translation = np.array([t.x, t.y, t.z], dtype=np.float64)
     quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
-    # scipy raises on a zero quaternion and silently turns NaN into a NaN rotation.
-    if not (np.isfinite(translation).all() and np.isfinite(quat).all() and np.linalg.norm(quat) > 1e-9):
+    # scipy raises on a zero quaternion, turns NaN into a NaN rotation and, its norm overflowing, a huge
+    # one into a zero matrix: scaled by its largest component first, any finite non-zero one is a rotation.
+    scale = float(np.abs(quat).max()) if np.isfinite(quat).all() else 0.0
+    if not (np.isfinite(translation).all() and scale > 0):
         raise RecordingContentError(
             f"translation {translation.tolist()} and quaternion {quat.tolist()}; "
             "expected finite numbers and a non-zero quaternion"
         )
     out = np.eye(4)
-    out[:3, :3] = Rotation.from_quat(quat).as_matrix()
+    out[:3, :3] = Rotation.from_quat(quat / scale).as_matrix()
     out[:3, 3] = translation
     return out
 

@@ -110,3 +110,12 @@ def test_a_broken_transform_is_refused_where_it_is_used(
     # Links off the path still read.
     np.testing.assert_allclose(t.lookup("camera_link", "optical"), C, atol=1e-12)
     np.testing.assert_allclose(t.lookup("base", "tool0"), A, atol=1e-12)
+
+
+def test_a_huge_quaternion_is_still_its_rotation() -> None:
+    """Found by the fuzz campaign: scipy's norm overflowed and gave a zero matrix for (1e308, 1e308, 0, 1)."""
+    quat = (1e308, 1e308, 0.0, 1.0)
+    expected = Rotation.from_quat([1.0, 1.0, 0.0, 0.0]).as_matrix()
+    np.testing.assert_allclose(
+        transform_to_matrix(broken("p", "c", quat).transform)[:3, :3], expected, atol=1e-12
+    )
