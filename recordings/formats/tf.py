@@ -21,7 +21,7 @@ def transform_to_matrix(transform: Any) -> np.ndarray:
     translation = np.array([t.x, t.y, t.z], dtype=np.float64)
     quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
     # scipy raises on a zero quaternion, turns NaN into a NaN rotation and, its norm overflowing, a huge
-    # one into a zero matrix: scaled by its largest component first, any finite non-zero one is a rotation.
+    # one into a zero matrix. A huge or tiny one is scaled first; the rest are left exactly as they are.
     scale = float(np.abs(quat).max()) if np.isfinite(quat).all() else 0.0
     if not (np.isfinite(translation).all() and scale > 0):
         raise RecordingContentError(
@@ -29,7 +29,7 @@ def transform_to_matrix(transform: Any) -> np.ndarray:
             "expected finite numbers and a non-zero quaternion"
         )
     out = np.eye(4)
-    out[:3, :3] = Rotation.from_quat(quat / scale).as_matrix()
+    out[:3, :3] = Rotation.from_quat(quat / scale if not 1e-150 < scale < 1e150 else quat).as_matrix()
     out[:3, 3] = translation
     return out
 

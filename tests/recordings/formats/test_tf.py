@@ -112,9 +112,10 @@ def test_a_broken_transform_is_refused_where_it_is_used(
     np.testing.assert_allclose(t.lookup("base", "tool0"), A, atol=1e-12)
 
 
-def test_a_huge_quaternion_is_still_its_rotation() -> None:
+@pytest.mark.parametrize("scale", [1e308, 5e-324])
+def test_a_huge_or_tiny_quaternion_is_still_its_rotation(scale: float) -> None:
     """Found by the fuzz campaign: scipy's norm overflowed and gave a zero matrix for (1e308, 1e308, 0, 1)."""
-    quat = (1e308, 1e308, 0.0, 1.0)
+    quat = (scale, scale, 0.0, 0.0)
     expected = Rotation.from_quat([1.0, 1.0, 0.0, 0.0]).as_matrix()
     np.testing.assert_allclose(
         transform_to_matrix(broken("p", "c", quat).transform)[:3, :3], expected, atol=1e-12
