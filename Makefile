@@ -12,7 +12,7 @@ MYPY_SHIM := .mypy_shim
 # The merge kernels' A/B bench compares this tree's speed with this commit's (before their refactor).
 KERNELS_BASE ?= b75cbc0e6d63b5ee5521f9408a3978775a5a1849
 
-.PHONY: setup test test-fast lint format ingest inspect capture merge report scans scenes demo bench golden clean
+.PHONY: setup test test-fast fuzz lint format ingest inspect capture merge report scans scenes demo bench golden clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -30,6 +30,10 @@ test: setup lint
 ## test-fast: the suite without tests marked slow
 test-fast: setup
 	$(BIN)/pytest -q -m "not slow"
+
+## fuzz: the fuzz campaign (tests/fuzz) with many new examples each run; CI runs a few fixed ones
+fuzz: setup
+	HYPOTHESIS_PROFILE=fuzz $(BIN)/pytest -q tests/fuzz
 
 # mypy and import-linter cannot follow setuptools' package-dir mapping: they read the packages through a symlink farm.
 $(MYPY_SHIM)/cellscan:
