@@ -530,7 +530,8 @@ def _accumulate_band(
     for v in range(v_start, v1):
         for u in range(u_start if v == v_start else 0, width):
             z = depth[v, u] * scale
-            if z < limits[RANGE_MIN] - cut or z > limits[RANGE_MAX] + cut or z <= 0.0:
+            # Written so that NaN (32FC1's no data) fails it: every comparison with NaN is false.
+            if not (limits[RANGE_MIN] - cut <= z <= limits[RANGE_MAX] + cut) or z <= 0.0:
                 continue
             px = rays[v, u, 0] * z
             py = rays[v, u, 1] * z

@@ -111,11 +111,6 @@ def test_an_undamaged_recording_goes_through(
         check_merge(tmp_path / fmt)
 
 
-def known_merge_nan_crash(spec: ScanSpec, outcome: Outcome) -> bool:
-    """Known bug: the merge kernels' range check lets NaN depth through and may fail in kernels.py."""
-    return spec.nonfinite_depth and outcome.error is not None and "stages/merge/kernels.py" in outcome.error
-
-
 # Found by the campaign: a zero quaternion in /tf_static raised a traceback from ingest.
 ZERO_QUATERNION = ScanSpec(
     "16UC1", False, (FrameSpec(FIRST_STAMP_NS, FIRST_STAMP_NS),), tf_quaternion=(0.0, 0.0, 0.0, 0.0)
@@ -140,9 +135,6 @@ def test_bad_values_in_a_recording_give_a_result_or_one_line(
         if spec.broken_hand_eye:
             assert check_ingest(ws)["hand_eye_source"] == "none", ingested.describe()
     if merged is None:
-        return
-    if known_merge_nan_crash(spec, merged):
-        event("known: merge kernels fail on NaN depth")
         return
     check_outcome(merged)
     check_workspace(ws)
