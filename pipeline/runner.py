@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import logging
 import time
 from collections.abc import Callable, Mapping
@@ -27,6 +29,8 @@ from cellscan.pipeline.dag import STAGES, Settings, Stage, StageCall, order, req
 from cellscan.pipeline.errors import PipelineError, WorkspaceError
 
 log = logging.getLogger("cellscan")
+PACKAGES = ("pipeline", "stages", "recordings", "reports")
+"""The source folders whose code :func:`code_sha256` covers."""
 
 
 @dataclass(frozen=True)
@@ -47,6 +51,21 @@ class StageRun:
 def cellscan_version() -> str:
     """Return the installed cellscan version."""
     return version("cellscan")
+
+
+@functools.cache
+def code_sha256() -> str:
+    """The sha256 of cellscan's Python sources, so an artefact made by other code is never fresh.
+
+    The package version alone does not change between commits, so a stage whose code changed would
+    be skipped with the artefacts of the old code.
+    """
+    digest = hashlib.sha256()
+    root = Path(__file__).resolve().parent.parent  # the folder holding pipeline/, stages/, ...
+    for package in PACKAGES:
+        for path in sorted((root / package).rglob("*.py")):
+            digest.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()
 
 
 def _upstream(ws: Path, stage: Stage) -> dict[str, dict[str, Any]]:
@@ -85,7 +104,8 @@ def _fingerprint(manifest: dict[str, Any]) -> Any:
     inputs = {
         k: {kk: vv for kk, vv in v.items() if kk != "path"} for k, v in manifest.get("inputs", {}).items()
     }
-    return manifest.get("cellscan_version"), manifest.get("parameters"), inputs
+    code = manifest.get("cellscan_version"), manifest.get("code_sha256")
+    return code, manifest.get("parameters"), inputs
 
 
 def run_stage(
@@ -129,6 +149,7 @@ def _run_locked(
     planned = {
         "stage": name,
         "cellscan_version": cellscan_version(),
+        "code_sha256": code_sha256(),
         "parameters": settings.to_params(),
         "inputs": _inputs(sources, manifests),
     }

@@ -21,6 +21,7 @@ from cellscan.pipeline.cli.types import (
     COUNT,
     NON_NEGATIVE_M,
     POSITIVE_M,
+    THREADS,
     TRANSFORM,
     Number,
 )
@@ -115,7 +116,7 @@ def print_merge(run: StageRun, ws: Path) -> None:
     type=BOX,
     help="Bounding box xmin,ymin,zmin,xmax,ymax,zmax in m (base frame); points outside are dropped.",
 )
-@click.option("--threads", type=COUNT, help="Frames merged in parallel [2].")
+@click.option("--threads", type=THREADS, help="Frames merged in parallel [2].")
 @click.option(
     "--neighbours",
     type=click.Choice(NEIGHBOURS),

@@ -192,4 +192,6 @@ POSITIVE = Number(0.0, low_open=True)
 NON_NEGATIVE_M = Number(0.0, unit="m")
 CLOCK_OFFSET_S = Number(-4e9, 4e9, unit="s")
 """A clock offset: stamps are int64 nanoseconds, so an offset beyond about 9e9 s overflows them."""
-COUNT = click.IntRange(min=1)
+COUNT = click.IntRange(min=1, max=1_000_000)
+"""A count of points, observations or frames; beyond a million it is a typo (and must fit int64)."""
+THREADS = click.IntRange(min=1, max=256)

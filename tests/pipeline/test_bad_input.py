@@ -60,7 +60,11 @@ SCAN = str(DATA / "sim_part_a.mcap")
         (["ingest", SCAN, "-o", "ws", "--depth-scale", "-0.001"], "'--depth-scale': '-0.001': expected"),
         (["ingest", SCAN, "-o", "ws", "--flange-T-camera", ""], "'--flange-T-camera': '': expected"),
         (["merge", "-o", "ws", "--voxel", "0"], "'--voxel': '0': expected a number above 0 m"),
-        (["merge", "-o", "ws", "--threads", "0"], "'--threads': 0 is not in the range x>=1"),
+        (["merge", "-o", "ws", "--threads", "0"], "'--threads': 0 is not in the range 1<=x<=256"),
+        (
+            ["merge", "-o", "ws", "--min-points", "10000000000000000000"],
+            "'--min-points': 10000000000000000000 is not in",
+        ),
         (["merge", "-o", "ws", "--omega", "-0.1"], "'--omega': '-0.1': expected a number at least 0 m"),
         (["capture", "-o", "rec", "--joint-offsets", "nan,0,0,0,0,0"], "'--joint-offsets': 'nan,0,0,0,0,0'"),
         (["capture", "-o", "rec", "--hand-eye", "nan,0,0,0,0,0"], "'--hand-eye': 'nan,0,0,0,0,0'"),

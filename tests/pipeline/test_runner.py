@@ -118,3 +118,14 @@ def test_tree_hash_covers_names_and_contents(tmp_path: Path) -> None:
     first = sha256_tree(tmp_path / "a")
     (tmp_path / "a" / "x").rename(tmp_path / "a" / "y")
     assert sha256_tree(tmp_path / "a") != first
+
+
+def test_other_code_makes_a_stage_stale(
+    tmp_path: Path, recording: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    ws = tmp_path / "ws"
+    first = run_stage(ws, "ingest", IngestSettings(), {"recording": recording})
+    assert first.manifest["code_sha256"] == runner.code_sha256()
+    assert run_stage(ws, "ingest", IngestSettings(), {"recording": recording}).skipped
+    monkeypatch.setattr(runner, "code_sha256", lambda: "0" * 64)
+    assert not run_stage(ws, "ingest", IngestSettings(), {"recording": recording}).skipped
