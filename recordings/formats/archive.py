@@ -41,6 +41,7 @@ from scipy.spatial.transform import Rotation
 
 from cellscan.recordings.formats.errors import ArchiveFormatError
 from cellscan.recordings.formats.reader import Recording, TopicInfo, one_line
+from cellscan.recordings.formats.writer import camera_info
 
 INTRINSIC_FILE = "camera_intrinsic.json"
 DEPTH_TOPIC = "/camera/depth/image"
@@ -189,28 +190,8 @@ class ArchiveRecording(Recording):
         return self._msg("std_msgs/msg/Header", stamp=stamp, frame_id=frame_id)
 
     def _camera_info(self, stamp_ns: int) -> Any:
-        k = self._k
-        return self._msg(
-            "sensor_msgs/msg/CameraInfo",
-            header=self._header(stamp_ns, CAMERA_FRAME),
-            height=self._height,
-            width=self._width,
-            distortion_model="plumb_bob",
-            d=np.zeros(5),
-            k=k.reshape(-1),
-            r=np.eye(3).reshape(-1),
-            p=np.hstack([k, np.zeros((3, 1))]).reshape(-1),
-            binning_x=0,
-            binning_y=0,
-            roi=self._msg(
-                "sensor_msgs/msg/RegionOfInterest",
-                x_offset=0,
-                y_offset=0,
-                height=0,
-                width=0,
-                do_rectify=False,
-            ),
-        )
+        header = self._header(stamp_ns, CAMERA_FRAME)
+        return camera_info(self._msg, header, self._width, self._height, self._k, np.zeros(5), "plumb_bob")
 
     def _tf(self, stamp_ns: int, pose: np.ndarray) -> Any:
         x, y, z, w = (float(v) for v in Rotation.from_matrix(pose[:3, :3]).as_quat())

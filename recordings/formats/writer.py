@@ -103,6 +103,44 @@ COMPRESSED_DEPTH_QUANTIZATION = 100.0
 _QOS_INFINITE = QosTime(9223372036, 854775807)
 
 
+def camera_info(
+    msg: Callable[..., Any],
+    header: Any,
+    width: int,
+    height: int,
+    k: np.ndarray,
+    d: np.ndarray,
+    distortion_model: str,
+) -> Any:
+    """A rectified ``sensor_msgs/CameraInfo`` (R = I, P = [K | 0], no binning or ROI).
+
+    Args:
+        msg: The target typestore's message factory (type name and fields in, message out).
+        header: The message's header.
+        width: Image width in pixels.
+        height: Image height in pixels.
+        k: 3x3 camera matrix.
+        d: Distortion coefficients of ``distortion_model``.
+        distortion_model: E.g. ``plumb_bob``.
+    """
+    return msg(
+        "sensor_msgs/msg/CameraInfo",
+        header=header,
+        height=height,
+        width=width,
+        distortion_model=distortion_model,
+        d=d,
+        k=k.reshape(-1),
+        r=np.eye(3).reshape(-1),
+        p=np.hstack([k, np.zeros((3, 1))]).reshape(-1),
+        binning_x=0,
+        binning_y=0,
+        roi=msg(
+            "sensor_msgs/msg/RegionOfInterest", x_offset=0, y_offset=0, height=0, width=0, do_rectify=False
+        ),
+    )
+
+
 def _offered_qos(latched: bool) -> Qos:
     durability = QosDurability.TRANSIENT_LOCAL if latched else QosDurability.VOLATILE
     return Qos(
@@ -533,26 +571,14 @@ class RecordingWriter:
             text = f"{topic}: K must be a finite 3x3 matrix, got shape {k.shape}"
             raise RecordingContentError(text)
         k = k.reshape(3, 3)
-        msg = self._msg(
-            "sensor_msgs/msg/CameraInfo",
-            header=self._header(topic, stamp_ns, frame_id),
-            height=height,
-            width=width,
-            distortion_model=distortion_model,
-            d=np.asarray(D, dtype=np.float64),
-            k=k.reshape(-1),
-            r=np.eye(3).reshape(-1),
-            p=np.hstack([k, np.zeros((3, 1))]).reshape(-1),
-            binning_x=0,
-            binning_y=0,
-            roi=self._msg(
-                "sensor_msgs/msg/RegionOfInterest",
-                x_offset=0,
-                y_offset=0,
-                height=0,
-                width=0,
-                do_rectify=False,
-            ),
+        msg = camera_info(
+            self._msg,
+            self._header(topic, stamp_ns, frame_id),
+            width,
+            height,
+            k,
+            np.asarray(D, dtype=np.float64),
+            distortion_model,
         )
         self.write(topic, "sensor_msgs/msg/CameraInfo", msg, stamp_ns)
 
