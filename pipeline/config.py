@@ -68,22 +68,17 @@ MAX_CLOCK_OFFSET_S = 4e9
 """Stamps are int64 nanoseconds; larger offsets overflow them."""
 
 
-def _number(value: Any, where: str, low: float | None = None, high: float | None = None) -> float:
-    """A finite number within ``(low, high]`` (``low`` excluded) where they are given."""
+def _number(value: Any, where: str, *, positive: bool = False, within: float | None = None) -> float:
+    """A finite number; above 0 if ``positive``, at most ``within`` from 0 if given."""
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ConfigError(f"{where}: {value!r} is not a number")
     number = float(value)
     if not np.isfinite(number):
         raise ConfigError(f"{where}: {value!r} is not a finite number")
-    if (low is not None and number <= low) or (high is not None and number > high):
-        bounds = (
-            f"above {low:g}"
-            if high is None
-            else f"within ±{high:g}"
-            if low == -high
-            else f"in ({low}, {high}]"
-        )
-        raise ConfigError(f"{where}: {value!r}; expected a number {bounds}")
+    if positive and number <= 0:
+        raise ConfigError(f"{where}: {value!r}; expected a number above 0")
+    if within is not None and abs(number) > within:
+        raise ConfigError(f"{where}: {value!r}; expected a number within ±{within:g}")
     return number
 
 
@@ -175,12 +170,9 @@ def load_config(path: Path | None) -> CellConfig:
     scale = camera.get("depth_scale")
     ingest = IngestSettings(
         topics=TopicOverrides(**{k: _text(topics, k, f"{path}: topics") for k in topics}),
-        depth_scale=None if scale is None else _number(scale, f"{path}: camera.depth_scale", low=0.0),
+        depth_scale=None if scale is None else _number(scale, f"{path}: camera.depth_scale", positive=True),
         time_offset_s=_number(
-            camera.get("time_offset_s", 0.0),
-            f"{path}: camera.time_offset_s",
-            -MAX_CLOCK_OFFSET_S,
-            MAX_CLOCK_OFFSET_S,
+            camera.get("time_offset_s", 0.0), f"{path}: camera.time_offset_s", within=MAX_CLOCK_OFFSET_S
         ),
         urdf=(path.parent / urdf) if urdf else None,
         base_frame=_text(robot, "base_frame", f"{path}: robot", "base_link") or "base_link",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -22,6 +23,13 @@ from cellscan.pipeline.errors import ConfigError
 
 if TYPE_CHECKING:
     from cellscan.pipeline.runner import StageRun
+
+
+def _auto_or_off(name: str, default: str, text: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """An ``auto|off`` option: estimate a quantity when the poses make it observable, or never."""
+    return click.option(
+        name, type=click.Choice(["auto", "off"]), default=default, show_default=True, help=text
+    )
 
 
 def parse_plane(text: str) -> float | None:
@@ -134,27 +142,9 @@ def suggest(ws: Path, config: Path | None, opts: dict[str, Any]) -> None:
 @click.option(
     "--plane", default="auto", show_default=True, help="auto (found) or z=HEIGHT (known, base frame, m)."
 )
-@click.option(
-    "--depth-scale",
-    type=click.Choice(["auto", "off"]),
-    default="auto",
-    show_default=True,
-    help="Estimate the depth scale when observable.",
-)
-@click.option(
-    "--time-offset",
-    type=click.Choice(["auto", "off"]),
-    default="auto",
-    show_default=True,
-    help="Estimate the camera-to-robot time offset when observable.",
-)
-@click.option(
-    "--joint-offsets",
-    type=click.Choice(["auto", "off"]),
-    default="off",
-    show_default=True,
-    help="Estimate the observable joint zero offsets.",
-)
+@_auto_or_off("--depth-scale", "auto", "Estimate the depth scale when observable.")
+@_auto_or_off("--time-offset", "auto", "Estimate the camera-to-robot time offset when observable.")
+@_auto_or_off("--joint-offsets", "off", "Estimate the observable joint zero offsets.")
 @click.option(
     "--suggest", is_flag=True, help="Write a calibration trajectory that makes every direction observable."
 )
